@@ -1,0 +1,23 @@
+"""lerobot-onestep: the `onestep_flow` LeRobot policy, one-step (1 NFE) generative visuomotor control.
+
+Importing this package registers `onestep_flow` with LeRobot's policy registry. LeRobot imports it
+automatically through the discovery module `lerobot_policy_onestep_flow`.
+"""
+
+from .configuration_onestep_flow import OneStepFlowConfig
+
+__version__ = "0.1.0"
+__all__ = ["OneStepFlowConfig", "OneStepFlowPolicy", "make_onestep_flow_pre_post_processors", "__version__"]
+
+
+def __getattr__(name: str):
+    # The model and processors pull in torchvision; import them only when asked for.
+    if name == "OneStepFlowPolicy":
+        from .modeling_onestep_flow import OneStepFlowPolicy
+
+        return OneStepFlowPolicy
+    if name == "make_onestep_flow_pre_post_processors":
+        from .processor_onestep_flow import make_onestep_flow_pre_post_processors
+
+        return make_onestep_flow_pre_post_processors
+    raise AttributeError(f"module 'lerobot_onestep' has no attribute {name!r}")

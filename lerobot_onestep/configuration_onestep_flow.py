@@ -1,0 +1,362 @@
+"""Configuration of the one-step (1 NFE) flow policy `onestep_flow`."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs.types import FeatureType
+from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+CONSISTENCY_TARGETS = ("rcaf", "maniflow")
+NONFINITE_ACTION_MODES = ("raise", "hold")
+
+
+@PreTrainedConfig.register_subclass("onestep_flow")
+@dataclass
+class OneStepFlowConfig(PreTrainedConfig):
+    """Configuration for `OneStepFlowPolicy`, a DiTX flow policy that acts with one network call.
+
+    Defaults are the paper's (appendix, "Detailed hyperparameters", RoboTwin column). They describe a
+    model of about 130M parameters that trains at a few seconds a step on a CPU; for CPU work use the
+    named preset `OneStepFlowConfig.cpu_preset()` or the flags `--policy.n_layers=4 --policy.dim_model=256
+    --policy.n_heads=4`.
+
+    Inputs are any of `observation.state` (STATE), `observation.environment_state` (ENV) and camera
+    features (VISUAL, all of one shape); the output is `action`. Each input yields one conditioning
+    token per observation step; cameras go through a ResNet-18 first.
+
+    Flow convention (paper Eq. 2): x_t = (1 - t) x0 + t x1 with t = 0 pure noise, t = 1 data; the network
+    predicts a velocity v(x_t, t, dt, c), where the span dt = 0 asks for the instantaneous velocity and
+    dt > 0 for the average velocity over [t, t + dt]. One-step inference is x1 = x0 + v(x0, 0, 1, c).
+
+    Args:
+        n_obs_steps: Number of observation steps (the current one and the ones before it) fed to the
+            policy. Paper: 2.
+        horizon: Length H of the predicted action chunk, counted from the current step. Paper: 16.
+        n_action_steps: Actions of each chunk executed before the next chunk is predicted; at most
+            `horizon`. The paper executes 16 of 16 on RoboTwin and 3 of 4 on Adroit; 8 of 16 is Diffusion
+            Policy's closed-loop default and what we use.
+        normalization_mapping: Normalisation mode per feature type. Actions and states are min-max
+            scaled to [-1, 1] so that the unit Gaussian prior covers the data; images use mean/std.
+        vision_backbone: torchvision ResNet variant encoding each camera image ("resnet18" in the paper).
+        pretrained_backbone_weights: torchvision weights name for the backbone (e.g.
+            "ResNet18_Weights.IMAGENET1K_V1"); None trains from scratch. Off by default since weights
+            would be downloaded.
+        use_group_norm: Replace the backbone's BatchNorm with GroupNorm (16 channels per group), which
+            behaves the same in training and evaluation with small batches.
+        use_separate_rgb_encoder_per_camera: One backbone per camera instead of one shared backbone.
+        crop_shape: (height, width) crop applied to images before the backbone; None disables it.
+        crop_is_random: Random crop in training (always a centre crop in evaluation).
+        dim_model: Width of the DiTX transformer. Paper: 768.
+        n_layers: Number of DiTX blocks. Paper: 12.
+        n_heads: Attention heads per block; must divide `dim_model`. Paper: 8.
+        mlp_ratio: Hidden width of each block's MLP relative to `dim_model`.
+        dropout: Dropout inside attention and MLP.
+        timestep_embed_dim: Size of the sinusoidal embeddings of t and dt before their MLPs. Paper: 128.
+        num_inference_steps: Euler steps used to generate a chunk; 1 is the method's 1-NFE mode, N > 1
+            takes N steps of span 1/N (N network calls) for comparisons.
+        use_ema_for_inference: Act with the EMA weights (as Diffusion Policy and ManiFlow evaluate)
+            rather than the student's.
+        on_nonfinite_action: What `select_action` does when the network outputs NaN/inf: "raise" a
+            RuntimeError, or "hold" the last finite action and log an error.
+        ema_decay: Decay beta of the EMA teacher. Paper: 0.9999.
+        ema_warmup: Ramp the decay as min(ema_decay, (1 + n) / (10 + n)) over optimizer steps n (the
+            rule of diffusers' EMAModel), so that a short run's EMA is not stuck at initialisation.
+        use_rcaf: Enable the consistency part of the batch (span-conditioned training). With
+            `consistency_target="rcaf"` this is the paper's RCAF (Algorithm 1).
+        use_dtfc: Enable Dual-Timestep Frequency Consistency (Algorithm 2) on the flow part.
+        use_cfm: Enable the contrastive hinge of Contrastive Flow Matching (Algorithm 3) on the flow
+            part; without it the flow part uses plain flow matching (paper Eq. 3).
+            With all three switches off the objective is plain conditional flow matching over the whole
+            batch, the 10-step baseline of the paper's ablation.
+        consistency_target: Target of the consistency part: "rcaf" (the paper) or "maniflow" (ManiFlow's
+            consistency-flow target, the predecessor it is compared against).
+        flow_batch_ratio: Fraction r_flow of each batch used for the flow part (CFM + DTFC); the rest
+            is the consistency part. Paper: 0.75.
+        dt_min: Smallest span sampled for RCAF, span ~ U[dt_min, 1]. Not given in the paper; 0.05 keeps
+            the anchor step (rho * span) and each of the N tail steps above 0.005.
+        anchor_ratio: rho, the anchor step's share of the span (Eq. 7). Paper: 0.2. Must lie in (0, 1):
+            the paper reports divergence as rho -> 0, since the target's gain is 1/rho.
+        recursive_steps: N, the number of teacher steps in RCAF's recursive tail. Paper: 2.
+        residual_clamp: gamma, the bound on the residual correction xi. Paper: 5.0.
+        freq_weight: lambda_freq, the base weight of the DTFC loss. Paper: 0.2.
+        freq_warmup_steps: Optimizer steps of DTFC's linear curriculum alpha_curr = min(1, step /
+            freq_warmup_steps). The paper warms up for 200 of 1010 epochs (about 20% of training); our
+            default 20,000 is 20% of lerobot-train's default 100,000 steps. 0 disables the warm-up.
+        focal_alpha: alpha of DTFC's focal weight (1 + E / max E)^alpha. Paper: 2.0.
+        mask_sigma: sigma of DTFC's Gaussian timestep mask over normalised band indices. Paper: 0.3.
+        cfm_margin: m, the margin of the CFM hinge max(0, m - L_neg). Paper: 0.4.
+        cfm_weight: lambda_CFM, the weight of the hinge. Paper: 0.1.
+        optimizer_lr: AdamW learning rate. Paper: 5e-5.
+        optimizer_betas: AdamW betas.
+        optimizer_eps: AdamW epsilon.
+        optimizer_weight_decay: AdamW weight decay.
+        optimizer_grad_clip_norm: Gradient clipping norm applied by lerobot-train.
+        scheduler_warmup_steps: Linear learning-rate warm-up steps (scaled down for shorter runs).
+        scheduler_decay_steps: Length of the cosine decay (scaled down for shorter runs).
+        scheduler_decay_lr: Learning rate at the end of the cosine decay.
+    """
+
+    # Inputs / output structure.
+    n_obs_steps: int = 2
+    horizon: int = 16
+    n_action_steps: int = 8
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.MIN_MAX,
+            "ENV": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+
+    # Vision encoder.
+    vision_backbone: str = "resnet18"
+    pretrained_backbone_weights: str | None = None
+    use_group_norm: bool = True
+    use_separate_rgb_encoder_per_camera: bool = False
+    crop_shape: tuple[int, int] | None = None
+    crop_is_random: bool = True
+
+    # DiTX backbone.
+    dim_model: int = 768
+    n_layers: int = 12
+    n_heads: int = 8
+    mlp_ratio: float = 4.0
+    dropout: float = 0.0
+    timestep_embed_dim: int = 128
+
+    # Inference.
+    num_inference_steps: int = 1
+    use_ema_for_inference: bool = True
+    on_nonfinite_action: str = "raise"
+
+    # EMA teacher.
+    ema_decay: float = 0.9999
+    ema_warmup: bool = True
+
+    # Objective (Algorithm 4) and its ablation switches.
+    use_rcaf: bool = True
+    use_dtfc: bool = True
+    use_cfm: bool = True
+    consistency_target: str = "rcaf"
+    flow_batch_ratio: float = 0.75
+    dt_min: float = 0.05
+    anchor_ratio: float = 0.2
+    recursive_steps: int = 2
+    residual_clamp: float = 5.0
+    freq_weight: float = 0.2
+    freq_warmup_steps: int = 20_000
+    focal_alpha: float = 2.0
+    mask_sigma: float = 0.3
+    cfm_margin: float = 0.4
+    cfm_weight: float = 0.1
+
+    # Training presets.
+    optimizer_lr: float = 5e-5
+    optimizer_betas: tuple[float, float] = (0.95, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 1e-6
+    optimizer_grad_clip_norm: float = 10.0
+    scheduler_warmup_steps: int = 500
+    scheduler_decay_steps: int = 100_000
+    scheduler_decay_lr: float = 5e-6
+
+    # LeRobot's default (True) makes lerobot-train fail without a repo id.
+    push_to_hub: bool = False
+
+    @classmethod
+    def cpu_preset(cls, **overrides) -> OneStepFlowConfig:
+        """A CPU-sized model (4 layers, 4 heads, 256 wide) with the paper's objective unchanged."""
+        values = {"n_layers": 4, "n_heads": 4, "dim_model": 256, "device": "cpu"}
+        values.update(overrides)
+        return cls(**values)
+
+    def __post_init__(self):
+        super().__post_init__()
+        self._validate_values()
+
+    def _validate_values(self) -> None:
+        def check(name: str, ok: bool, expected: str) -> None:
+            if not ok:
+                raise ValueError(
+                    f"OneStepFlowConfig.{name}={getattr(self, name)!r} is invalid: expected {expected}."
+                )
+
+        def is_int(value) -> bool:
+            return isinstance(value, int) and not isinstance(value, bool)
+
+        def is_real(value) -> bool:
+            return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+        check("n_obs_steps", is_int(self.n_obs_steps) and self.n_obs_steps >= 1, "an integer >= 1")
+        check("horizon", is_int(self.horizon) and self.horizon >= 1, "an integer >= 1")
+        check(
+            "n_action_steps",
+            is_int(self.n_action_steps) and 1 <= self.n_action_steps <= self.horizon,
+            f"an integer in [1, horizon={self.horizon}]",
+        )
+        for key, mode in self.normalization_mapping.items():
+            if key not in FeatureType.__members__ or not isinstance(mode, (NormalizationMode, str)):
+                raise ValueError(
+                    f"OneStepFlowConfig.normalization_mapping has entry {key!r}: {mode!r}; expected keys among "
+                    f"{list(FeatureType.__members__)} mapped to one of {[m.value for m in NormalizationMode]}."
+                )
+            self.normalization_mapping[key] = NormalizationMode(mode)
+        check(
+            "vision_backbone",
+            isinstance(self.vision_backbone, str) and self.vision_backbone.startswith("resnet"),
+            "a torchvision ResNet name such as 'resnet18'",
+        )
+        check(
+            "pretrained_backbone_weights",
+            self.pretrained_backbone_weights is None
+            or (isinstance(self.pretrained_backbone_weights, str) and "_Weights." in self.pretrained_backbone_weights),
+            "None or a torchvision weights name such as 'ResNet18_Weights.IMAGENET1K_V1'",
+        )
+        if self.crop_shape is not None:
+            self.crop_shape = tuple(self.crop_shape)
+            check(
+                "crop_shape",
+                len(self.crop_shape) == 2 and all(is_int(d) and d > 0 for d in self.crop_shape),
+                "None or a pair of positive integers (height, width)",
+            )
+        check("dim_model", is_int(self.dim_model) and self.dim_model >= 1, "an integer >= 1")
+        check("n_layers", is_int(self.n_layers) and self.n_layers >= 1, "an integer >= 1")
+        check(
+            "n_heads",
+            is_int(self.n_heads) and self.n_heads >= 1 and self.dim_model % self.n_heads == 0,
+            f"a positive integer dividing dim_model={self.dim_model}",
+        )
+        check("mlp_ratio", is_real(self.mlp_ratio) and self.mlp_ratio > 0, "a number > 0")
+        check("dropout", is_real(self.dropout) and 0 <= self.dropout < 1, "a number in [0, 1)")
+        check(
+            "timestep_embed_dim",
+            is_int(self.timestep_embed_dim) and self.timestep_embed_dim >= 2 and self.timestep_embed_dim % 2 == 0,
+            "an even integer >= 2",
+        )
+        check(
+            "num_inference_steps",
+            is_int(self.num_inference_steps) and self.num_inference_steps >= 1,
+            "an integer >= 1",
+        )
+        check("on_nonfinite_action", self.on_nonfinite_action in NONFINITE_ACTION_MODES, f"one of {NONFINITE_ACTION_MODES}")
+        check("ema_decay", is_real(self.ema_decay) and 0 <= self.ema_decay < 1, "a number in [0, 1)")
+        check("consistency_target", self.consistency_target in CONSISTENCY_TARGETS, f"one of {CONSISTENCY_TARGETS}")
+        check("flow_batch_ratio", is_real(self.flow_batch_ratio) and 0 < self.flow_batch_ratio < 1, "a number in (0, 1)")
+        check("dt_min", is_real(self.dt_min) and 0 < self.dt_min <= 1, "a number in (0, 1]")
+        check(
+            "anchor_ratio",
+            is_real(self.anchor_ratio) and 0 < self.anchor_ratio < 1,
+            "a number in (0, 1) (the RCAF target's gain is 1/anchor_ratio; it diverges as anchor_ratio -> 0)",
+        )
+        check("recursive_steps", is_int(self.recursive_steps) and self.recursive_steps >= 1, "an integer >= 1")
+        check("residual_clamp", is_real(self.residual_clamp) and self.residual_clamp > 0, "a number > 0")
+        check("freq_weight", is_real(self.freq_weight) and self.freq_weight >= 0, "a number >= 0")
+        check("freq_warmup_steps", is_int(self.freq_warmup_steps) and self.freq_warmup_steps >= 0, "an integer >= 0")
+        check("focal_alpha", is_real(self.focal_alpha) and self.focal_alpha >= 0, "a number >= 0")
+        check("mask_sigma", is_real(self.mask_sigma) and self.mask_sigma > 0, "a number > 0")
+        check("cfm_margin", is_real(self.cfm_margin) and self.cfm_margin >= 0, "a number >= 0")
+        check("cfm_weight", is_real(self.cfm_weight) and self.cfm_weight >= 0, "a number >= 0")
+        check("optimizer_lr", is_real(self.optimizer_lr) and self.optimizer_lr > 0, "a number > 0")
+        check(
+            "scheduler_warmup_steps",
+            is_int(self.scheduler_warmup_steps) and self.scheduler_warmup_steps >= 0,
+            "an integer >= 0",
+        )
+        check(
+            "scheduler_decay_steps",
+            is_int(self.scheduler_decay_steps) and self.scheduler_decay_steps >= 1,
+            "an integer >= 1",
+        )
+
+    @property
+    def uses_consistency(self) -> bool:
+        """Whether training conditions the network on spans dt > 0 (and sampling therefore uses them)."""
+        return self.use_rcaf
+
+    def min_batch_size(self) -> int:
+        """Smallest batch `forward` can split into a flow part (>= 2 for in-batch negatives) and the rest."""
+        if not self.uses_consistency:
+            return 2 if self.use_cfm else 1
+        n = 2
+        while True:
+            n_flow = flow_part_size(n, self.flow_batch_ratio)
+            if n_flow >= (2 if self.use_cfm else 1) and n - n_flow >= 1:
+                return n
+            n += 1
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+        )
+
+    def validate_features(self) -> None:
+        """Check the input/output features LeRobot filled in from the dataset or environment."""
+        if self.action_feature is None:
+            raise ValueError(
+                f"onestep_flow needs an '{ACTION}' output feature; got output_features="
+                f"{list((self.output_features or {}).keys())}."
+            )
+        if len(self.action_feature.shape) != 1:
+            raise ValueError(f"'{ACTION}' must be a flat vector; got shape {tuple(self.action_feature.shape)}.")
+        if self.robot_state_feature is None and self.env_state_feature is None and not self.image_features:
+            raise ValueError(
+                f"onestep_flow needs at least one of '{OBS_STATE}', '{OBS_ENV_STATE}' or a camera among its "
+                f"input features; got {list((self.input_features or {}).keys())}."
+            )
+        for key, ft in (self.input_features or {}).items():
+            if ft.type in (FeatureType.STATE, FeatureType.ENV) and len(ft.shape) != 1:
+                raise ValueError(f"'{key}' must be a flat vector; got shape {tuple(ft.shape)}.")
+        images = self.image_features
+        if images:
+            first_key, first = next(iter(images.items()))
+            for key, ft in images.items():
+                if len(ft.shape) != 3 or ft.shape[0] != 3:
+                    raise ValueError(f"Camera '{key}' must have shape (3, H, W); got {tuple(ft.shape)}.")
+                if tuple(ft.shape) != tuple(first.shape):
+                    raise ValueError(
+                        f"All cameras must share one shape: '{key}' has {tuple(ft.shape)} but "
+                        f"'{first_key}' has {tuple(first.shape)}."
+                    )
+            if self.crop_shape is not None and (
+                self.crop_shape[0] > first.shape[1] or self.crop_shape[1] > first.shape[2]
+            ):
+                raise ValueError(
+                    f"OneStepFlowConfig.crop_shape={self.crop_shape} does not fit the camera images of shape "
+                    f"{tuple(first.shape)}."
+                )
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_obs_steps, 1))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        # The chunk starts at the current step: every predicted action lies in the future.
+        return list(range(self.horizon))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+
+def flow_part_size(batch_size: int, flow_batch_ratio: float) -> int:
+    """Number of samples of a batch that go to the flow part (Algorithm 4, line 3)."""
+    return int(round(batch_size * flow_batch_ratio))

@@ -1,0 +1,478 @@
+"""Training targets and losses of the one-step policy, as pure functions of tensors.
+
+Each function implements one equation or algorithm of the paper (equations numbered in the
+order of their ``\\begin{equation}`` blocks: Eq. 2 ``eq:ot_path``, Eq. 3 ``eq:fm_loss``,
+Eq. 5 ``eq:xi_combined``, Eq. 6 ``eq:loss_rcaf_final``, Eq. 7 ``eq:v_freq``, Eq. 8 the per-band
+error ``E_abs``, Eq. 9 ``eq:w_time``, Eq. 10 ``eq:loss_dtfc``, Eq. 11 ``eq:loss_cfm``, Eq. 14 the
+appendix closed form of the RCAF target).
+
+Conventions:
+    * Action chunks, velocities and noise have shape ``(B, H, D)`` (batch, horizon, action dim).
+    * Flow times ``t``, spans ``dt`` have shape ``(B,)``.
+    * OT path (Eq. 2): ``x_t = (1 - t) x0 + t x1``; ``t = 0`` is noise, ``t = 1`` is data, and the
+      path velocity is ``v_true = x1 - x0``.
+    * ``valid`` masks have shape ``(B, H)`` and are True (or 1.0) on real horizon steps and False on
+      padded ones, i.e. the negation of LeRobot's ``action_is_pad``.
+    * Squared distances are means over elements (the ``F.mse_loss`` convention), not sums.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor
+
+VelocityField = Callable[[Tensor, Tensor, Tensor], Tensor]
+"""A velocity field ``v(x, t, dt)`` with ``x`` of shape (B, H, D) and ``t``, ``dt`` of shape (B,)."""
+
+# Slack for `t_start + span <= 1`: spans and starts are sampled in floating point.
+_TIME_TOLERANCE = 1e-6
+
+
+# ========= shared helpers ============
+
+
+def _per_sample(t: Tensor, like: Tensor) -> Tensor:
+    """Reshape a (B,) tensor so that it broadcasts against ``like`` of shape (B, ...)."""
+    return t.reshape(-1, *([1] * (like.dim() - 1)))
+
+
+def _check_action_pair(name_a: str, a: Tensor, name_b: str, b: Tensor) -> None:
+    """Raise ValueError unless ``a`` and ``b`` are (B, H, D) tensors of the same shape."""
+    if a.dim() != 3:
+        raise ValueError(f"{name_a} must have shape (B, H, D), got shape {tuple(a.shape)}")
+    if a.shape != b.shape:
+        raise ValueError(
+            f"{name_a} and {name_b} must have the same shape, got {tuple(a.shape)} and {tuple(b.shape)}"
+        )
+
+
+def _check_times(name: str, t: Tensor, batch_size: int) -> None:
+    """Raise ValueError unless ``t`` has shape (batch_size,)."""
+    if t.shape != (batch_size,):
+        raise ValueError(f"{name} must have shape ({batch_size},), got shape {tuple(t.shape)}")
+
+
+def _check_valid(valid: Tensor | None, values: Tensor) -> None:
+    """Raise ValueError unless ``valid`` is None or a (B, H) mask matching ``values`` (B, H, D)."""
+    if valid is not None and valid.shape != values.shape[:2]:
+        raise ValueError(
+            f"valid must have shape (B, H) = {tuple(values.shape[:2])}, got shape {tuple(valid.shape)}"
+        )
+
+
+def _apply_valid(values: Tensor, valid: Tensor | None) -> Tensor:
+    """Zero the padded horizon steps of a (B, H, D) tensor (no-op when ``valid`` is None)."""
+    if valid is None:
+        return values
+    mask = valid.to(values.dtype).unsqueeze(-1)
+    # `where` rather than a bare product, so that a non-finite padded value cannot leak a NaN.
+    return torch.where(mask > 0, values * mask, torch.zeros_like(values))
+
+
+# ========= spectral transform ============
+
+
+def dct_matrix(
+    n: int, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None
+) -> Tensor:
+    """Orthonormal DCT-II matrix ``C`` (n, n), the DCT operator of Eq. 7 (eq:v_freq), ``X = C @ x``.
+
+    ``C[k, j] = s_k cos(pi (2j + 1) k / (2n))`` with ``s_0 = sqrt(1/n)`` and ``s_k = sqrt(2/n)``,
+    so ``C @ C.T = I`` and the inverse transform (DCT-III) is ``C.T``. It is rebuilt on every call
+    (n is the action horizon, a few dozen at most) rather than cached, which keeps it free of
+    global state, traceable by ``torch.compile``, and safe to create under ``torch.inference_mode``.
+    """
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    # Build in float64 when asked for it, otherwise in float32 (also for half types, then cast).
+    work_dtype = torch.float64 if dtype == torch.float64 else torch.float32
+    k = torch.arange(n, device=device).unsqueeze(1)
+    j = torch.arange(n, device=device).unsqueeze(0)
+    # Reduce the phase (2j + 1) k modulo the period 4n in exact integer arithmetic, so the cosine
+    # argument stays in [0, 2 pi) and keeps full precision for any n.
+    phase = ((2 * j + 1) * k) % (4 * n)
+    matrix = torch.cos(phase.to(work_dtype) * (math.pi / (2 * n)))
+    scale = torch.full((n, 1), math.sqrt(2.0 / n), dtype=work_dtype, device=device)
+    scale[0, 0] = math.sqrt(1.0 / n)
+    return (matrix * scale).to(dtype)
+
+
+def dct_ii(x: Tensor, dim: int = -2) -> Tensor:
+    """Orthonormal DCT-II of ``x`` along ``dim``, the DCT operator of Eq. 7 (eq:v_freq).
+
+    Equals ``scipy.fft.dct(x, type=2, norm="ortho", axis=dim)``. Implemented as a matmul with
+    ``dct_matrix`` so it is differentiable and linear: ``dct_ii(a) - dct_ii(b) == dct_ii(a - b)``.
+    The default ``dim=-2`` is the horizon axis of a (B, H, D) action chunk.
+    """
+    n = x.shape[dim]
+    matrix = dct_matrix(n, dtype=x.dtype, device=x.device)
+    moved = x.movedim(dim, -1)
+    return (moved @ matrix.transpose(0, 1)).movedim(-1, dim)
+
+
+# ========= reductions ============
+
+
+def masked_mean(values: Tensor, valid: Tensor | None = None) -> Tensor:
+    """Per-sample mean of a (B, H, D) tensor over its real horizon steps, the expectation in Eq. 3, 6, 11.
+
+    Args:
+        values: (B, H, D) per-element values (e.g. squared errors).
+        valid: optional (B, H) bool or float mask, True / 1.0 on real (non-padded) horizon steps.
+            A float mask acts as per-step weights. None means every step is real.
+
+    Returns:
+        (B,) mean over all non-batch elements of the real steps. A sample with no real step gives
+        0 rather than NaN.
+    """
+    if values.dim() != 3:
+        raise ValueError(f"values must have shape (B, H, D), got shape {tuple(values.shape)}")
+    if valid is None:
+        return values.mean(dim=(1, 2))
+    _check_valid(valid, values)
+    weights = valid.to(values.dtype)
+    total = _apply_valid(values, valid).sum(dim=(1, 2))
+    count = weights.sum(dim=1) * values.shape[2]
+    return total / count.clamp_min(torch.finfo(values.dtype).tiny)
+
+
+# ========= Flow Matching baseline ============
+
+
+def flow_matching_loss(v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None) -> Tensor:
+    """Plain Flow Matching regression loss, Eq. 3 (eq:fm_loss): the baseline objective.
+
+    ``mean_b masked_mean((v_pred - v_target)^2)`` with ``v_target = x1 - x0`` supplied by the
+    caller. Returns a scalar.
+    """
+    _check_action_pair("v_pred", v_pred, "v_target", v_target)
+    return masked_mean((v_pred - v_target).square(), valid).mean()
+
+
+# ========= RCAF: Recursive Consistent Action Flow ============
+
+
+class RCAFTarget(NamedTuple):
+    """Output of `rcaf_target` (Algorithm 1), all detached.
+
+    Attributes:
+        x_start: (B, H, D) OT-path state ``x_s`` at ``t_start`` (Eq. 2), the student's input.
+        v_target: (B, H, D) corrected velocity target ``sg(v_long - xi)``.
+        xi: (B, H, D) clamped directional residual correction of Eq. 5, logged as a diagnostic.
+    """
+
+    x_start: Tensor
+    v_target: Tensor
+    xi: Tensor
+
+
+def rcaf_target(
+    teacher: VelocityField,
+    x0: Tensor,
+    x1: Tensor,
+    t_start: Tensor,
+    span: Tensor,
+    *,
+    anchor_ratio: float,
+    recursive_steps: int,
+    residual_clamp: float,
+) -> RCAFTarget:
+    """Build the RCAF velocity target of Algorithm 1, with ``xi`` from Eq. 5 (eq:xi_combined).
+
+    Without the clamp this is the appendix closed form (Eq. 14), with ``k = 1 / anchor_ratio``:
+    ``v_target = (1 - k) v_long + k D_rec / span + v_true``.
+
+    Args:
+        teacher: EMA teacher velocity field ``v(x, t, dt)``; only called under ``torch.no_grad``.
+        x0: (B, H, D) noise.
+        x1: (B, H, D) expert action chunk.
+        t_start: (B,) start time ``t_s``.
+        span: (B,) span ``Delta t`` with ``span > 0`` and ``t_start + span <= 1``.
+        anchor_ratio: rho in (0, 1): the fraction of the span covered by the OT anchor step.
+        recursive_steps: N >= 1: teacher sub-steps over the rest of the span.
+        residual_clamp: gamma > 0: elementwise bound on ``|xi|``.
+
+    Returns:
+        RCAFTarget(x_start, v_target, xi), all detached.
+    """
+    if not 0.0 < anchor_ratio < 1.0:
+        raise ValueError(f"anchor_ratio must be in (0, 1) (exclusive), got {anchor_ratio}")
+    if isinstance(recursive_steps, bool) or not isinstance(recursive_steps, int) or recursive_steps < 1:
+        raise ValueError(f"recursive_steps must be an int >= 1, got {recursive_steps!r}")
+    if not residual_clamp > 0.0:
+        raise ValueError(f"residual_clamp must be > 0, got {residual_clamp}")
+    _check_action_pair("x0", x0, "x1", x1)
+    _check_times("t_start", t_start, x0.shape[0])
+    _check_times("span", span, x0.shape[0])
+    if bool((span <= 0).any()):
+        raise ValueError(f"span must be > 0 elementwise, got min {span.min().item()}")
+    if bool((t_start < 0).any()):
+        raise ValueError(f"t_start must be >= 0 elementwise, got min {t_start.min().item()}")
+    if bool((t_start + span > 1.0 + _TIME_TOLERANCE).any()):
+        raise ValueError(
+            f"t_start + span must be <= 1 elementwise, got max {(t_start + span).max().item()}"
+        )
+
+    with torch.no_grad():
+        t_s = _per_sample(t_start, x0)
+        dt = _per_sample(span, x0)
+        x_start = (1.0 - t_s) * x0 + t_s * x1
+        v_true = x1 - x0
+        t_end = t_start + span
+
+        # 1. Teacher long-term prediction over the whole span.
+        v_long = teacher(x_start, t_start, span)
+
+        # 2. Anchor step: follow the OT velocity exactly for rho * span.
+        dt_anchor = anchor_ratio * span
+        t_1 = t_start + dt_anchor
+        x_curr = x_start + v_true * _per_sample(dt_anchor, x0)
+
+        # 3. Teacher N-step recursive tail over [t_1, t_end].
+        dt_sub = (t_end - t_1) / recursive_steps
+        dt_sub_b = _per_sample(dt_sub, x0)
+        d_rec = torch.zeros_like(x_start)
+        for i in range(1, recursive_steps + 1):
+            t_c = t_1 + (i - 1) * dt_sub
+            step = teacher(x_curr, t_c, dt_sub) * dt_sub_b
+            d_rec = d_rec + step
+            x_curr = x_curr + step
+
+        # 4. Residual correction xi (Eq. 5) and the stop-gradient target.
+        v_est = (v_long * dt - d_rec) / _per_sample(dt_anchor, x0)
+        xi = torch.clamp(v_est - v_true, -residual_clamp, residual_clamp)
+        v_target = v_long - xi
+
+    return RCAFTarget(x_start.detach(), v_target.detach(), xi.detach())
+
+
+def rcaf_loss(v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None) -> Tensor:
+    """RCAF regression loss, Eq. 6 (eq:loss_rcaf_final): student velocity vs the RCAF target.
+
+    ``mean_b masked_mean((v_pred - v_target)^2)`` with ``v_target`` from `rcaf_target` (already
+    detached). Returns a scalar.
+    """
+    _check_action_pair("v_pred", v_pred, "v_target", v_target)
+    return masked_mean((v_pred - v_target).square(), valid).mean()
+
+
+# ========= DTFC: Dual-Timestep Frequency Consistency ============
+
+
+def dtfc_loss(
+    v_a: Tensor,
+    v_b: Tensor,
+    t_a: Tensor,
+    t_b: Tensor,
+    *,
+    focal_alpha: float,
+    mask_sigma: float,
+    eps: float = 1e-8,
+    valid: Tensor | None = None,
+) -> Tensor:
+    """Spectral consistency loss between velocities at two flow times, Algorithm 2 / Eq. 10 (eq:loss_dtfc).
+
+    Steps, per sample, over the DCT bands ``k = 0..H-1`` of the horizon axis:
+        1. ``diff_hat = DCT(v_a - v_b)`` (Eq. 7, by linearity of the DCT); with ``valid`` the
+           padded steps of ``v_a - v_b`` are zeroed first, so they carry no loss and no gradient.
+        2. ``E_abs[k] = mean_d |diff_hat[k, d]|`` (Eq. 8).
+        3. Focal weight ``(1 + E_abs[k] / (max_j E_abs[j] + eps)) ** focal_alpha``.
+        4. Dual-timestep mask (Eq. 9): ``max_{t in {t_a, t_b}} exp(-(f_k - t)^2 / (2 sigma^2))`` with
+           ``f_k = k / (H - 1)`` (``f = 0`` when ``H == 1``).
+        5. ``w = focal * mask``, normalised by its mean over bands: ``w_norm = w / mean_k w``.
+        6. Loss ``mean_{b,k} w_norm[b, k] * E_abs[b, k] ** 2``.
+
+    This follows Algorithm 2 where it differs from Eq. 10: Algorithm 2 returns
+    ``Mean(w / Mean(w) * E_abs^2)``, the square of the per-band mean absolute error, while Eq. 10
+    weights the per-band mean of squares ``mean_d diff_hat^2`` and sums over bands. The two agree
+    when ``D == 1``; for ``D > 1`` the algorithm's version is never larger per band.
+
+    The weights are constants: they are computed from a detached ``E_abs``, so the gradient
+    flows only through the ``E_abs ** 2`` factor. The paper does not say whether gradients pass
+    through the weights; treating them as constants keeps the focal term a re-weighting (as in
+    focal-frequency losses) instead of a term the model can lower by flattening its spectrum.
+
+    Args:
+        v_a: (B, H, D) predicted velocity at ``t_a``.
+        v_b: (B, H, D) predicted velocity at ``t_b``.
+        t_a: (B,) flow time of ``v_a`` in [0, 1].
+        t_b: (B,) flow time of ``v_b`` in [0, 1].
+        focal_alpha: alpha >= 0, focal exponent (0 disables the focal weight).
+        mask_sigma: sigma > 0, bandwidth of the Gaussian timestep mask.
+        eps: keeps the focal ratio finite when every band has zero error.
+        valid: optional (B, H) mask of real horizon steps.
+
+    Returns:
+        Scalar loss; exactly 0 when ``v_a == v_b``.
+    """
+    if not focal_alpha >= 0.0:
+        raise ValueError(f"focal_alpha must be >= 0, got {focal_alpha}")
+    if not mask_sigma > 0.0:
+        raise ValueError(f"mask_sigma must be > 0, got {mask_sigma}")
+    _check_action_pair("v_a", v_a, "v_b", v_b)
+    batch_size, horizon, _ = v_a.shape
+    _check_times("t_a", t_a, batch_size)
+    _check_times("t_b", t_b, batch_size)
+    _check_valid(valid, v_a)
+
+    diff_hat = dct_ii(_apply_valid(v_a - v_b, valid), dim=-2)
+    e_abs = diff_hat.abs().mean(dim=-1)  # (B, H)
+
+    with torch.no_grad():
+        e_const = e_abs.detach()
+        focal = (1.0 + e_const / (e_const.amax(dim=1, keepdim=True) + eps)) ** focal_alpha
+
+        if horizon > 1:
+            freq = torch.arange(horizon, device=v_a.device, dtype=v_a.dtype) / (horizon - 1)
+        else:
+            freq = torch.zeros(1, device=v_a.device, dtype=v_a.dtype)
+        times = torch.stack([t_a, t_b], dim=1).to(v_a.dtype)  # (B, 2)
+        log_mask = (-(freq[None, :, None] - times[:, None, :]).square() / (2.0 * mask_sigma**2)).amax(dim=2)
+        # w is divided by its per-sample mean below, so a per-sample factor cancels; shifting the
+        # log-mask to a zero maximum avoids all bands underflowing to 0 (then 0/0) for tiny sigma.
+        time_mask = torch.exp(log_mask - log_mask.amax(dim=1, keepdim=True))
+
+        weights = focal * time_mask
+        weights = weights / weights.mean(dim=1, keepdim=True)
+
+    return (weights * e_abs.square()).mean()
+
+
+def spectral_relative_error(
+    v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None, eps: float = 1e-8
+) -> tuple[Tensor, Tensor]:
+    """Low- and high-band relative spectral error: the diagnostic of appendix fig:training_curves (e-f).
+
+    For each half of the bands (low: ``k < ceil(H / 2)``, high: the rest), with all samples and
+    action dims pooled: ``||DCT(v_pred - v_target)||_2 / (||DCT(v_target)||_2 + eps)``. Padded
+    steps (``valid`` False) are zeroed before the transform. Computed without gradient.
+
+    Returns:
+        (low, high) scalar tensors; ``high`` is 0 when ``H == 1`` (no high band).
+    """
+    _check_action_pair("v_pred", v_pred, "v_target", v_target)
+    _check_valid(valid, v_pred)
+    with torch.no_grad():
+        err_hat = dct_ii(_apply_valid(v_pred - v_target, valid), dim=-2)
+        target_hat = dct_ii(_apply_valid(v_target, valid), dim=-2)
+        split = (v_pred.shape[1] + 1) // 2
+
+        def relative(band: slice) -> Tensor:
+            err = err_hat[:, band]
+            if err.numel() == 0:
+                return torch.zeros((), dtype=v_pred.dtype, device=v_pred.device)
+            return torch.linalg.vector_norm(err) / (torch.linalg.vector_norm(target_hat[:, band]) + eps)
+
+        return relative(slice(0, split)), relative(slice(split, None))
+
+
+# ========= CFM: Contrastive Flow Matching ============
+
+
+def cfm_terms(v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Per-sample positive and negative distances of Eq. 11 (eq:loss_cfm), steps 1-3 of Algorithm 3.
+
+    ``L_pos = masked_mean((v_pred - v_target)^2)`` and
+    ``L_neg = masked_mean((v_pred - roll(v_target, 1, dim=0))^2)``: sample ``i`` is pushed away
+    from the target of sample ``i - 1`` (in-batch cyclic negatives). For ``L_neg`` a step counts
+    only when it is real in both the sample and its negative, since a padded target step is not
+    an action of the other scene.
+
+    Returns:
+        (L_pos, L_neg), each of shape (B,).
+    """
+    _check_action_pair("v_pred", v_pred, "v_target", v_target)
+    _check_valid(valid, v_pred)
+    v_neg = v_target.roll(1, dims=0)
+    if valid is None:
+        valid_neg = None
+    else:
+        valid_f = valid.to(v_pred.dtype)
+        valid_neg = valid_f * valid_f.roll(1, dims=0)
+    l_pos = masked_mean((v_pred - v_target).square(), valid)
+    l_neg = masked_mean((v_pred - v_neg).square(), valid_neg)
+    return l_pos, l_neg
+
+
+def cfm_loss(
+    v_pred: Tensor,
+    v_target: Tensor,
+    *,
+    margin: float,
+    weight: float,
+    valid: Tensor | None = None,
+) -> Tensor:
+    """Contrastive Flow Matching loss, Eq. 11 (eq:loss_cfm) / Algorithm 3.
+
+    ``mean_b [L_pos + weight * relu(margin - L_neg)]`` with the terms of `cfm_terms`.
+
+    Args:
+        v_pred: (B, H, D) predicted velocity, B >= 2.
+        v_target: (B, H, D) target velocity (``x1 - x0`` on the flow branch).
+        margin: m >= 0, hinge margin on the negative distance.
+        weight: lambda_CFM >= 0, weight of the repulsive term.
+        valid: optional (B, H) mask of real horizon steps.
+
+    Returns:
+        Scalar loss.
+    """
+    if not margin >= 0.0:
+        raise ValueError(f"margin must be >= 0, got {margin}")
+    if not weight >= 0.0:
+        raise ValueError(f"weight must be >= 0, got {weight}")
+    _check_action_pair("v_pred", v_pred, "v_target", v_target)
+    if v_pred.shape[0] < 2:
+        # roll(1) of a single sample is the sample itself: its "negative" would be its own target.
+        raise ValueError(
+            f"batch size of the flow part must be >= 2 for in-batch negatives, got {v_pred.shape[0]}"
+        )
+    l_pos, l_neg = cfm_terms(v_pred, v_target, valid)
+    return (l_pos + weight * F.relu(margin - l_neg)).mean()
+
+
+# ========= ManiFlow consistency-flow baseline ============
+
+
+def maniflow_target(
+    teacher: VelocityField, x0: Tensor, x1: Tensor, t: Tensor, dt: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Consistency-flow target of ManiFlow (arXiv 2509.01819), the predecessor baseline of the paper.
+
+    ``t_next = min(t + dt, 1)``; ``x_t`` and ``x_next`` lie on the OT path (Eq. 2); the teacher's
+    one-step jump from ``x_next`` to ``t = 1`` gives the endpoint estimate
+    ``x_next + (1 - t_next) * teacher(x_next, t_next, dt)``, and the target is the constant
+    velocity that reaches it from ``x_t``:
+    ``v_target = (x_next + (1 - t_next) * teacher(x_next, t_next, dt) - x_t) / (1 - t)``.
+
+    Args:
+        teacher: EMA teacher velocity field ``v(x, t, dt)``; only called under ``torch.no_grad``.
+        x0: (B, H, D) noise.
+        x1: (B, H, D) expert action chunk.
+        t: (B,) flow time, ``t < 1`` (the caller samples it from {0, 0.1, ..., 0.9}).
+        dt: (B,) step to the teacher's time, ``dt >= 0``.
+
+    Returns:
+        (x_t, v_target), both detached, of shape (B, H, D).
+    """
+    _check_action_pair("x0", x0, "x1", x1)
+    _check_times("t", t, x0.shape[0])
+    _check_times("dt", dt, x0.shape[0])
+    if bool((t >= 1.0).any()):
+        raise ValueError(f"t must be < 1 elementwise, got max {t.max().item()}")
+    if bool((dt < 0).any()):
+        raise ValueError(f"dt must be >= 0 elementwise, got min {dt.min().item()}")
+
+    with torch.no_grad():
+        t_next = torch.clamp(t + dt, max=1.0)
+        t_b = _per_sample(t, x0)
+        t_next_b = _per_sample(t_next, x0)
+        x_t = (1.0 - t_b) * x0 + t_b * x1
+        x_next = (1.0 - t_next_b) * x0 + t_next_b * x1
+        x_end = x_next + (1.0 - t_next_b) * teacher(x_next, t_next, dt)
+        v_target = (x_end - x_t) / (1.0 - t_b)
+    return x_t.detach(), v_target.detach()

@@ -1,0 +1,336 @@
+"""OneStepFlowPolicy: a DiTX flow policy trained with RCAF + DTFC + CFM that acts with one network call.
+
+The paper's training step (Algorithm 4) lives in `OneStepFlowPolicy.forward`; the losses themselves
+are pure functions in `lerobot_onestep.losses`; the backbone is `lerobot_onestep.ditx.DiTX`.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from collections import deque
+
+import torch
+from torch import Tensor, nn
+
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION
+
+from . import losses
+from .configuration_onestep_flow import OneStepFlowConfig, flow_part_size
+from .ditx import DiTX
+from .encoders import ObservationEncoder
+
+logger = logging.getLogger(__name__)
+
+# ManiFlow samples its consistency start times from this grid (arXiv 2509.01819).
+MANIFLOW_TIME_GRID = tuple(i / 10 for i in range(10))
+
+
+class OneStepFlowModel(nn.Module):
+    """The velocity field v(x_t, t, dt, c): observation encoder + DiTX. The EMA teacher is a copy of it."""
+
+    def __init__(self, config: OneStepFlowConfig):
+        super().__init__()
+        self.encoder = ObservationEncoder(config)
+        self.ditx = DiTX(
+            action_dim=config.action_feature.shape[0],
+            horizon=config.horizon,
+            dim_model=config.dim_model,
+            n_layers=config.n_layers,
+            n_heads=config.n_heads,
+            mlp_ratio=config.mlp_ratio,
+            dropout=config.dropout,
+            timestep_embed_dim=config.timestep_embed_dim,
+        )
+
+    def encode(self, observation: dict[str, Tensor]) -> Tensor:
+        return self.encoder(observation)
+
+    def velocity(self, x: Tensor, t: Tensor, dt: Tensor, cond: Tensor) -> Tensor:
+        return self.ditx(x, t, dt, cond)
+
+
+class OneStepFlowPolicy(PreTrainedPolicy):
+    """One-step generative visuomotor policy (RCAF + DTFC + CFM on a DiTX flow backbone)."""
+
+    config_class = OneStepFlowConfig
+    name = "onestep_flow"
+
+    def __init__(self, config: OneStepFlowConfig, **kwargs):
+        """`kwargs` (dataset_stats, dataset_meta from LeRobot's factory) are accepted and unused:
+        normalisation happens in the processors."""
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.model = OneStepFlowModel(config)
+        # The EMA teacher: same architecture, never optimised, updated in `update()`, saved with the
+        # student in model.safetensors under "ema_model.".
+        self.ema_model = copy.deepcopy(self.model)
+        self.ema_model.requires_grad_(False)
+        self.ema_model.eval()
+        # Optimizer steps taken so far; drives the EMA warm-up and the DTFC curriculum, and is saved in
+        # the state dict so a resumed run continues both.
+        self.register_buffer("optimizer_step", torch.zeros((), dtype=torch.long))
+        self.reset()
+
+    def get_optim_params(self):
+        return self.model.parameters()
+
+    def reset(self):
+        """Clear the observation and action queues; LeRobot calls this on every env reset."""
+        self._obs_queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self.model.encoder.input_keys}
+        self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        self._last_action: Tensor | None = None
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.ema_model.eval()  # the teacher always predicts deterministically
+        return self
+
+    # ========= EMA teacher =========
+
+    def current_ema_decay(self) -> float:
+        """EMA decay for the next update, with the optional warm-up min(beta, (1 + n) / (10 + n))."""
+        n = int(self.optimizer_step.item())
+        if not self.config.ema_warmup:
+            return self.config.ema_decay
+        return min(self.config.ema_decay, (1 + n) / (10 + n))
+
+    @torch.no_grad()
+    def update(self) -> None:
+        """After each optimizer step: theta_EMA <- beta theta_EMA + (1 - beta) theta (Algorithm 4, line 12)."""
+        decay = self.current_ema_decay()
+        ema_params = list(self.ema_model.parameters())
+        params = [p.detach() for p in self.model.parameters()]
+        torch._foreach_lerp_(ema_params, params, 1.0 - decay)
+        for ema_buf, buf in zip(self.ema_model.buffers(), self.model.buffers(), strict=True):
+            ema_buf.copy_(buf)
+        self.optimizer_step += 1
+
+    def curriculum_alpha(self) -> float:
+        """DTFC curriculum alpha_curr = min(1, step / freq_warmup_steps) in optimizer steps."""
+        if self.config.freq_warmup_steps == 0:
+            return 1.0
+        return min(1.0, int(self.optimizer_step.item()) / self.config.freq_warmup_steps)
+
+    # ========= input checking =========
+
+    def _observation_window(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Pick the policy's inputs out of `batch` and give each a time axis of n_obs_steps.
+
+        Accepts a window (B, n_obs_steps, *shape) or a single frame (B, *shape), which is repeated
+        over the window as at the start of an episode. Extra keys (`task`, `action: None`, ...) are
+        ignored. Missing keys, wrong shapes and non-finite values raise a ValueError naming the key.
+        """
+        window = {}
+        n_obs = self.config.n_obs_steps
+        for key in self.model.encoder.input_keys:
+            if key not in batch or batch[key] is None:
+                raise ValueError(
+                    f"onestep_flow is missing input feature '{key}' (configured inputs: "
+                    f"{self.model.encoder.input_keys}; batch keys: {sorted(batch)})."
+                )
+            value = batch[key]
+            if not isinstance(value, Tensor):
+                raise ValueError(f"Input feature '{key}' must be a tensor; got {type(value).__name__}.")
+            shape = tuple(self.config.input_features[key].shape)
+            if value.ndim == len(shape) + 1 and tuple(value.shape[1:]) == shape:
+                value = value.unsqueeze(1).expand(-1, n_obs, *shape)
+            elif not (value.ndim == len(shape) + 2 and tuple(value.shape[1:]) == (n_obs, *shape)):
+                raise ValueError(
+                    f"Input feature '{key}' has shape {tuple(value.shape)}; expected (B, {n_obs}, "
+                    f"{', '.join(map(str, shape))}) or (B, {', '.join(map(str, shape))})."
+                )
+            if not torch.isfinite(value).all():
+                raise ValueError(f"Input feature '{key}' contains NaN or inf values.")
+            window[key] = value
+        return window
+
+    # ========= inference =========
+
+    def _acting_model(self) -> OneStepFlowModel:
+        return self.ema_model if self.config.use_ema_for_inference else self.model
+
+    def sample_chunk(self, window: dict[str, Tensor], noise: Tensor | None = None, num_steps: int | None = None) -> Tensor:
+        """Generate a full action chunk (B, horizon, action_dim) by Euler integration from noise.
+
+        With num_steps = 1 this is the paper's single-step inference x1 = x0 + v(x0, t=0, dt=1, c): one
+        DiTX call. With N steps it takes N Euler steps of span 1/N. A model trained without the
+        span-conditioned consistency branch never saw dt > 0, so it is queried at dt = 0.
+        """
+        model = self._acting_model()
+        num_steps = self.config.num_inference_steps if num_steps is None else num_steps
+        cond = model.encode(window)
+        b = cond.shape[0]
+        shape = (b, self.config.horizon, self.config.action_feature.shape[0])
+        if noise is None:
+            x = torch.randn(shape, device=cond.device, dtype=cond.dtype)
+        else:
+            if tuple(noise.shape) != shape:
+                raise ValueError(f"noise has shape {tuple(noise.shape)}; expected {shape}.")
+            x = noise.to(device=cond.device, dtype=cond.dtype)
+        step = 1.0 / num_steps
+        dt = torch.full((b,), step if self.config.uses_consistency else 0.0, device=cond.device)
+        for i in range(num_steps):
+            t = torch.full((b,), i * step, device=cond.device)
+            x = x + step * model.velocity(x, t, dt, cond)
+        return x
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """The next `n_action_steps` actions (B, n_action_steps, action_dim), normalised.
+
+        `batch` holds a window of observations (B, n_obs_steps, ...) or a single frame (B, ...).
+        """
+        chunk = self.sample_chunk(self._observation_window(batch), noise=noise)
+        return chunk[:, : self.config.n_action_steps]
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """One action (B, action_dim) per call; the network runs once every `n_action_steps` calls."""
+        frame = self._observation_window(batch)  # validates; each value (B, n_obs, ...)
+        for key, value in frame.items():
+            queue = self._obs_queues[key]
+            latest = value[:, -1]
+            while len(queue) < queue.maxlen - 1:
+                queue.append(latest)
+            queue.append(latest)
+        if len(self._action_queue) == 0:
+            window = {key: torch.stack(list(queue), dim=1) for key, queue in self._obs_queues.items()}
+            chunk = self.predict_action_chunk(window, noise=noise)
+            if not torch.isfinite(chunk).all():
+                chunk = self._handle_nonfinite(chunk)
+            self._action_queue.extend(chunk.transpose(0, 1))
+        action = self._action_queue.popleft()
+        self._last_action = action
+        return action
+
+    def _handle_nonfinite(self, chunk: Tensor) -> Tensor:
+        message = "onestep_flow produced a non-finite action chunk (NaN or inf)"
+        if self.config.on_nonfinite_action == "hold" and self._last_action is not None:
+            logger.error("%s; holding the last finite action (on_nonfinite_action='hold').", message)
+            return self._last_action.unsqueeze(1).expand_as(chunk).clone()
+        raise RuntimeError(
+            f"{message}; refusing to send it to the robot. Check the checkpoint and the observation "
+            f"statistics (on_nonfinite_action={self.config.on_nonfinite_action!r})."
+        )
+
+    # ========= training (Algorithm 4) =========
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        """One training step's loss L_RCAF + L_CFM + lambda_freq * alpha_curr * L_DTFC and diagnostics."""
+        cfg = self.config
+        window = self._observation_window(batch)
+        if ACTION not in batch:
+            raise ValueError(f"onestep_flow.forward needs '{ACTION}' in the batch; got keys {sorted(batch)}.")
+        x1 = batch[ACTION]
+        expected = (cfg.horizon, cfg.action_feature.shape[0])
+        if x1.ndim != 3 or tuple(x1.shape[1:]) != expected:
+            raise ValueError(f"'{ACTION}' has shape {tuple(x1.shape)}; expected (B, {expected[0]}, {expected[1]}).")
+        if not torch.isfinite(x1).all():
+            raise ValueError(f"'{ACTION}' contains NaN or inf values.")
+        b = x1.shape[0]
+        if b < cfg.min_batch_size():
+            raise ValueError(
+                f"onestep_flow needs a batch of at least {cfg.min_batch_size()} samples to split it into a flow "
+                f"part (flow_batch_ratio={cfg.flow_batch_ratio}, >= 2 samples for CFM's in-batch negatives) and "
+                f"a consistency part; got batch size {b}."
+            )
+        pad = batch.get(f"{ACTION}_is_pad")
+        valid = torch.ones(x1.shape[:2], dtype=torch.bool, device=x1.device) if pad is None else ~pad.bool()
+        device = x1.device
+
+        # 1. Encode observations once; every student call below reuses these tokens.
+        cond = self.model.encode(window)
+        x0 = torch.randn_like(x1)
+
+        # 2. Partition the batch into the flow part (F) and the consistency part (C).
+        n_flow = flow_part_size(b, cfg.flow_batch_ratio) if cfg.uses_consistency else b
+        flow, cons = slice(0, n_flow), slice(n_flow, b)
+        x0_f, x1_f, valid_f = x0[flow], x1[flow], valid[flow]
+        v_true_f = x1_f - x0_f
+
+        # 3. Flow part: x_a on the OT path at t_a ~ U[0, 1]; DTFC's x_b on the same path at t_b.
+        t_a = torch.rand(n_flow, device=device)
+        x_a = (1 - t_a)[:, None, None] * x0_f + t_a[:, None, None] * x1_f
+        inputs_x, inputs_t, inputs_dt, inputs_cond = [x_a], [t_a], [torch.zeros_like(t_a)], [cond[flow]]
+        if cfg.use_dtfc:
+            t_b = torch.rand(n_flow, device=device)
+            x_b = x_a + (t_b - t_a)[:, None, None] * v_true_f
+            inputs_x.append(x_b), inputs_t.append(t_b), inputs_dt.append(torch.zeros_like(t_b))
+            inputs_cond.append(cond[flow])
+
+        # 4. Consistency part: the teacher's target for the span-conditioned velocity (Algorithm 1).
+        info: dict[str, float] = {}
+        if cfg.uses_consistency:
+            x0_c, x1_c = x0[cons], x1[cons]
+            n_cons = b - n_flow
+            with torch.no_grad():
+                teacher_cond = self.ema_model.encode({k: v[cons] for k, v in window.items()})
+
+            def teacher(x: Tensor, t: Tensor, dt: Tensor) -> Tensor:
+                return self.ema_model.velocity(x, t, dt, teacher_cond)
+
+            if cfg.consistency_target == "rcaf":
+                span = cfg.dt_min + (1 - cfg.dt_min) * torch.rand(n_cons, device=device)
+                t_s = (1 - span) * torch.rand(n_cons, device=device)
+                x_s, v_target_c, xi = losses.rcaf_target(
+                    teacher,
+                    x0_c,
+                    x1_c,
+                    t_s,
+                    span,
+                    anchor_ratio=cfg.anchor_ratio,
+                    recursive_steps=cfg.recursive_steps,
+                    residual_clamp=cfg.residual_clamp,
+                )
+                xi_abs = xi.abs()
+                info["rcaf_xi_max"] = xi_abs.max().item()
+                info["rcaf_xi_clamped_frac"] = (xi_abs >= cfg.residual_clamp).float().mean().item()
+            else:
+                grid = torch.tensor(MANIFLOW_TIME_GRID, device=device)
+                t_s = grid[torch.randint(len(grid), (n_cons,), device=device)]
+                span = torch.rand(n_cons, device=device)
+                x_s, v_target_c = losses.maniflow_target(teacher, x0_c, x1_c, t_s, span)
+            inputs_x.append(x_s), inputs_t.append(t_s), inputs_dt.append(span), inputs_cond.append(cond[cons])
+
+        # 5. All student calls (t_a, t_b, t_s) as one batched DiTX call.
+        v_all = self.model.velocity(
+            torch.cat(inputs_x), torch.cat(inputs_t), torch.cat(inputs_dt), torch.cat(inputs_cond)
+        )
+        v_a = v_all[:n_flow]
+
+        # 6. Losses (Eq. 11): L_RCAF + L_CFM + lambda_freq * alpha_curr * L_DTFC.
+        if cfg.use_cfm:
+            loss_flow = losses.cfm_loss(v_a, v_true_f, margin=cfg.cfm_margin, weight=cfg.cfm_weight, valid=valid_f)
+            with torch.no_grad():
+                l_pos, l_neg = losses.cfm_terms(v_a, v_true_f, valid=valid_f)
+            info["cfm_l_neg_mean"] = l_neg.mean().item()
+            info["cfm_hinge_active_frac"] = (l_neg < cfg.cfm_margin).float().mean().item()
+        else:
+            loss_flow = losses.flow_matching_loss(v_a, v_true_f, valid=valid_f)
+        total = loss_flow
+        info["loss_flow"] = loss_flow.item()
+
+        if cfg.use_dtfc:
+            v_b = v_all[n_flow : 2 * n_flow]
+            loss_dtfc = losses.dtfc_loss(
+                v_a, v_b, t_a, t_b, focal_alpha=cfg.focal_alpha, mask_sigma=cfg.mask_sigma, valid=valid_f
+            )
+            alpha_curr = self.curriculum_alpha()
+            total = total + cfg.freq_weight * alpha_curr * loss_dtfc
+            info["loss_dtfc"] = loss_dtfc.item()
+            info["dtfc_alpha_curr"] = alpha_curr
+
+        if cfg.uses_consistency:
+            v_s = v_all[-(b - n_flow) :]
+            loss_cons = losses.rcaf_loss(v_s, v_target_c, valid=valid[cons])
+            total = total + loss_cons
+            info[f"loss_{cfg.consistency_target}"] = loss_cons.item()
+
+        low, high = losses.spectral_relative_error(v_a.detach(), v_true_f, valid=valid_f)
+        info["spec_rel_err_low"] = low.item()
+        info["spec_rel_err_high"] = high.item()
+        info["loss_total"] = total.item()
+        return total, info
