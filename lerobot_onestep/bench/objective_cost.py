@@ -1,0 +1,294 @@
+"""Training-step cost of the full objective (Algorithm 4) relative to plain flow matching.
+
+Both variants share the network (same size, same initial weights), the batch and the optimizer
+settings; only the objective's switches differ. A training step is what lerobot-train does per batch:
+forward, backward, gradient clipping, AdamW step, `policy.update()` (the EMA teacher). The two
+variants alternate step by step (ABAB...) after warm-up, so background load hits both alike, and
+medians are reported.
+
+Why the target is a ratio of 2: the full objective makes one batched student DiTX call over 1.75x the
+samples (75% flow part, doubled by DTFC's second timestep, + 25% consistency part), three teacher
+DiTX calls on the 25% consistency part under no_grad (about 0.25 of a student forward+backward over
+the full batch) and one teacher encoder pass; the optimizer and EMA costs are shared.
+
+    python -m lerobot_onestep.bench.objective_cost [--quick] [--image] [--profile] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import sys
+import time
+from collections.abc import Mapping
+
+import torch
+
+from lerobot.utils.constants import ACTION
+
+from ..modeling_onestep_flow import OneStepFlowPolicy
+from . import SizeSpec, machine_info, make_config, median, param_count, random_observation, resolve_sizes, vector_features, write_json
+
+PLAIN_FLOW = {"use_rcaf": False, "use_dtfc": False, "use_cfm": False}
+TARGET_RATIO = 2.0
+STATE_DIM, ACTION_DIM, IMAGE_SHAPE = 39, 4, (3, 84, 84)
+DEFAULT_BATCH = 64
+# The paper-size model falls back to this batch when one step of the full objective at
+# DEFAULT_BATCH takes longer than PAPER_STEP_BUDGET_S on this machine.
+PAPER_FALLBACK_BATCH = 16
+PAPER_STEP_BUDGET_S = 20.0
+DEFAULT_STEPS = {"cpu": 20, "paper": 5}
+DEFAULT_WARMUP = {"cpu": 3, "paper": 1}
+
+
+def training_step(policy: OneStepFlowPolicy, optimizer: torch.optim.Optimizer, batch: dict) -> float:
+    """One lerobot-train step (forward, backward, clip, AdamW, EMA update); returns its wall time in s."""
+    start = time.perf_counter()
+    loss, _ = policy.forward(batch)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), policy.config.optimizer_grad_clip_norm)
+    optimizer.step()
+    policy.update()
+    return time.perf_counter() - start
+
+
+def synthetic_batch(config, features: Mapping, batch_size: int, seed: int = 0) -> dict:
+    """A training batch of random observations and actions in [-1, 1] (timings do not depend on values)."""
+    g = torch.Generator().manual_seed(seed)
+    batch = random_observation(features, batch_size, config.n_obs_steps, g)
+    action_dim = config.action_feature.shape[0]
+    batch[ACTION] = torch.rand(batch_size, config.horizon, action_dim, generator=g) * 2 - 1
+    batch[f"{ACTION}_is_pad"] = torch.zeros(batch_size, config.horizon, dtype=torch.bool)
+    return batch
+
+
+def phase_breakdown(policy: OneStepFlowPolicy, optimizer: torch.optim.Optimizer, batch: dict) -> dict[str, float]:
+    """Milliseconds of one training step split into encoder / DiTX (student, teacher) / rest of forward /
+    backward / optimizer / EMA, from forward hooks on the four sub-networks."""
+    spent = {"student_encoder": 0.0, "teacher_encoder": 0.0, "student_ditx": 0.0, "teacher_ditx": 0.0}
+    calls = {"student_ditx": 0, "teacher_ditx": 0}
+    started: dict[str, float] = {}
+    handles = []
+    modules = {
+        "student_encoder": policy.model.encoder,
+        "teacher_encoder": policy.ema_model.encoder,
+        "student_ditx": policy.model.ditx,
+        "teacher_ditx": policy.ema_model.ditx,
+    }
+    for name, module in modules.items():
+
+        def pre(_m, _a, name=name):
+            started[name] = time.perf_counter()
+
+        def post(_m, _a, _o, name=name):
+            spent[name] += time.perf_counter() - started[name]
+            if name in calls:
+                calls[name] += 1
+
+        handles += [module.register_forward_pre_hook(pre), module.register_forward_hook(post)]
+    try:
+        t0 = time.perf_counter()
+        loss, _ = policy.forward(batch)
+        t1 = time.perf_counter()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        t2 = time.perf_counter()
+        torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), policy.config.optimizer_grad_clip_norm)
+        optimizer.step()
+        t3 = time.perf_counter()
+        policy.update()
+        t4 = time.perf_counter()
+    finally:
+        for handle in handles:
+            handle.remove()
+    ms = {name: 1e3 * seconds for name, seconds in spent.items()}
+    ms["forward_rest"] = 1e3 * (t1 - t0) - sum(ms.values())  # targets, losses, diagnostics, .item()
+    ms["backward"] = 1e3 * (t2 - t1)
+    ms["clip_and_adamw"] = 1e3 * (t3 - t2)
+    ms["ema_update"] = 1e3 * (t4 - t3)
+    ms["total"] = 1e3 * (t4 - t0)
+    ms["student_ditx_calls"] = calls["student_ditx"]
+    ms["teacher_ditx_calls"] = calls["teacher_ditx"]
+    return ms
+
+
+def profile_step(policy: OneStepFlowPolicy, optimizer: torch.optim.Optimizer, batch: dict, row_limit: int = 15) -> str:
+    """torch.profiler table (top ops by self CPU time) of one training step."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        training_step(policy, optimizer, batch)
+    return prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=row_limit)
+
+
+def _per_size(value, label: str, default: Mapping[str, int], fallback: int) -> int:
+    if value is None:
+        return default.get(label, fallback)
+    if isinstance(value, Mapping):
+        return value.get(label, default.get(label, fallback))
+    return int(value)
+
+
+def run_objective_cost(
+    sizes: SizeSpec = ("cpu", "paper"),
+    batch_size: int | Mapping[str, int] | None = None,
+    steps: int | Mapping[str, int] | None = None,
+    warmup: int | Mapping[str, int] | None = None,
+    image: bool = False,
+    json_path: str | None = None,
+    profile: bool = False,
+    seed: int = 0,
+    verbose: bool = True,
+) -> dict:
+    """Median ms per training step of the full objective and of plain flow matching, per model size.
+
+    Args:
+        sizes: model sizes ("cpu", "paper") or {label: config overrides}.
+        batch_size: one batch size for every size, {label: batch size}, or None: 64, except that the
+            "paper" size drops to 16 when a warm-up step of the full objective at 64 takes >= 20 s.
+        steps: timed steps per variant (int or per label); None: 20 at CPU size, 5 at paper size.
+        warmup: untimed steps per variant before timing (int or per label); None: 3 / 1.
+        image: add one 84x84 camera (and with it the ResNet-18 encoder) to the state-only inputs.
+        json_path: where to write the result, or None.
+        profile: also return a torch.profiler table of one step of each variant.
+        seed: seed of the (shared) initial weights and of the batch.
+        verbose: print progress and the final table.
+
+    Returns:
+        {"machine", "features", "sizes": {label: {"params", "batch_size", "batch_note", "ms_per_step":
+        {"full", "plain"}, "ms_samples", "ratio_full_over_plain", "target_met", "breakdown_ms"}},
+        "target": "full/plain <= 2.0", "target_met"}.
+    """
+    features = vector_features(STATE_DIM, ACTION_DIM, image_shape=IMAGE_SHAPE if image else None)
+    result = {
+        "machine": machine_info(),
+        "features": {
+            "state_dim": STATE_DIM,
+            "action_dim": ACTION_DIM,
+            "camera": f"{IMAGE_SHAPE[1]}x{IMAGE_SHAPE[2]}" if image else None,
+        },
+        "step": "forward + backward + clip_grad_norm + AdamW step + policy.update() (EMA)",
+        "target": f"full/plain <= {TARGET_RATIO}",
+        "sizes": {},
+    }
+    log = print if verbose else (lambda *a, **k: None)
+
+    for label, overrides in resolve_sizes(sizes).items():
+        n_steps = _per_size(steps, label, DEFAULT_STEPS, 5)
+        n_warmup = _per_size(warmup, label, DEFAULT_WARMUP, 1)
+        auto_batch = batch_size is None and label == "paper"
+        batch = _per_size(batch_size, label, {}, DEFAULT_BATCH)
+
+        policies, optimizers = {}, {}
+        for variant, switches in (("full", {}), ("plain", PLAIN_FLOW)):
+            config = make_config(overrides, features, **switches)
+            torch.manual_seed(seed)  # identical initial weights for both variants
+            policies[variant] = OneStepFlowPolicy(config).train()
+            optimizers[variant] = config.get_optimizer_preset().build(policies[variant].get_optim_params())
+        config = policies["full"].config
+        n_params = param_count(policies["full"].model)
+        assert n_params == param_count(policies["plain"].model)
+        log(
+            f"[{label}] {config.n_layers} layers x {config.dim_model} wide x {config.n_heads} heads, "
+            f"{n_params / 1e6:.2f}M params (student), batch {batch}, {n_warmup} warm-up + {n_steps} timed steps each"
+        )
+
+        data = synthetic_batch(config, features, batch, seed)
+        batch_note = "requested" if not auto_batch else f"{DEFAULT_BATCH}: one full step took < {PAPER_STEP_BUDGET_S:.0f} s"
+        warm_times = {"full": [], "plain": []}
+        for i in range(max(n_warmup, 1 if auto_batch else 0)):
+            for variant in ("full", "plain"):
+                warm_times[variant].append(training_step(policies[variant], optimizers[variant], data))
+            if auto_batch and i == 0 and warm_times["full"][-1] >= PAPER_STEP_BUDGET_S:
+                batch = PAPER_FALLBACK_BATCH
+                batch_note = (
+                    f"{PAPER_FALLBACK_BATCH} (CPU budget): one full step at batch {DEFAULT_BATCH} took "
+                    f"{warm_times['full'][-1]:.1f} s >= {PAPER_STEP_BUDGET_S:.0f} s"
+                )
+                log(f"[{label}] {batch_note}")
+                data = synthetic_batch(config, features, batch, seed)
+        log(f"[{label}] warm-up s: " + ", ".join(f"{v} {[round(t, 3) for t in ts]}" for v, ts in warm_times.items()))
+
+        samples = {"full": [], "plain": []}
+        for _ in range(n_steps):
+            for variant in ("full", "plain"):  # ABAB...
+                samples[variant].append(1e3 * training_step(policies[variant], optimizers[variant], data))
+        ms = {variant: median(values) for variant, values in samples.items()}
+        ratio = ms["full"] / ms["plain"]
+        breakdown = {variant: phase_breakdown(policies[variant], optimizers[variant], data) for variant in policies}
+        entry = {
+            "model": {"n_layers": config.n_layers, "dim_model": config.dim_model, "n_heads": config.n_heads},
+            "params": n_params,
+            "batch_size": batch,
+            "batch_note": batch_note,
+            "steps": n_steps,
+            "warmup": n_warmup,
+            "ms_per_step": ms,
+            "ms_samples": {v: [round(x, 2) for x in xs] for v, xs in samples.items()},
+            "ratio_full_over_plain": ratio,
+            "target_met": ratio <= TARGET_RATIO,
+            "breakdown_ms": breakdown,
+        }
+        if profile:
+            entry["profile"] = {v: profile_step(policies[v], optimizers[v], data) for v in policies}
+            for variant, table in entry["profile"].items():
+                log(f"[{label}] profile of one {variant} step:\n{table}")
+        result["sizes"][label] = entry
+        log(f"[{label}] full {ms['full']:.1f} ms, plain {ms['plain']:.1f} ms, ratio {ratio:.3f}")
+        del policies, optimizers, data
+        gc.collect()
+
+    result["target_met"] = all(entry["target_met"] for entry in result["sizes"].values())
+    write_json(result, json_path)
+    if verbose:
+        print(format_table(result))
+    return result
+
+
+def format_table(result: Mapping) -> str:
+    m = result["machine"]
+    lines = [
+        f"Training step = {result['step']}; {m['platform']}, torch {m['torch']}, {m['torch_threads']} threads",
+        f"{'size':<7}{'params':>10}{'batch':>7}{'full ms':>11}{'plain ms':>11}{'full/plain':>12}  target <= {TARGET_RATIO}",
+    ]
+    for label, e in result["sizes"].items():
+        lines.append(
+            f"{label:<7}{e['params'] / 1e6:>9.2f}M{e['batch_size']:>7}{e['ms_per_step']['full']:>11.1f}"
+            f"{e['ms_per_step']['plain']:>11.1f}{e['ratio_full_over_plain']:>12.3f}  {'met' if e['target_met'] else 'NOT met'}"
+        )
+        if e["batch_note"] != "requested":
+            lines.append(f"{'':7}batch {e['batch_note']}")
+    lines.append("breakdown of one step (ms):")
+    for label, e in result["sizes"].items():
+        for variant, b in e["breakdown_ms"].items():
+            parts = ", ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}" for k, v in b.items())
+            lines.append(f"  {label}/{variant}: {parts}")
+    lines.append(f"target full/plain <= {TARGET_RATIO}: {'met' if result['target_met'] else 'NOT met'}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="CPU size only, 1 warm-up + 6 timed steps.")
+    parser.add_argument("--image", action="store_true", help="Add one 84x84 camera to the inputs.")
+    parser.add_argument("--profile", action="store_true", help="Print a torch.profiler table of one step of each variant.")
+    parser.add_argument("--sizes", nargs="+", default=None, choices=["cpu", "paper"])
+    parser.add_argument("--batch-size", type=int, default=None)
+    parser.add_argument("--steps", type=int, default=None)
+    parser.add_argument("--warmup", type=int, default=None)
+    parser.add_argument("--json", default=None, help="Write the result as JSON here.")
+    args = parser.parse_args(argv)
+    sizes = args.sizes or (["cpu"] if args.quick else ["cpu", "paper"])
+    steps = args.steps if args.steps is not None else (6 if args.quick else None)
+    warmup = args.warmup if args.warmup is not None else (1 if args.quick else None)
+    # The verdict is printed; a missed target is a finding to report, not a failed run.
+    run_objective_cost(
+        sizes=sizes, batch_size=args.batch_size, steps=steps, warmup=warmup, image=args.image, json_path=args.json,
+        profile=args.profile,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,134 @@
+"""OneStepFlowConfig: paper defaults, validation messages, registration and plugin discovery."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from lerobot.configs import PreTrainedConfig
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot_onestep import OneStepFlowConfig
+
+
+def test_registered_under_onestep_flow():
+    assert PreTrainedConfig.get_choice_class("onestep_flow") is OneStepFlowConfig
+    assert OneStepFlowConfig().type == "onestep_flow"
+
+
+def test_lerobot_discovers_the_plugin_by_distribution_name():
+    # A fresh interpreter that never imports lerobot_onestep itself: LeRobot's own plugin discovery
+    # must import the distribution `lerobot_policy_onestep_flow` and so register the policy type.
+    code = (
+        "from lerobot.utils.import_utils import register_third_party_plugins\n"
+        "from lerobot.configs import PreTrainedConfig\n"
+        "assert 'onestep_flow' not in PreTrainedConfig.get_known_choices()\n"
+        "register_third_party_plugins()\n"
+        "from lerobot.policies.factory import get_policy_class\n"
+        "print(get_policy_class('onestep_flow').__name__)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().splitlines()[-1] == "OneStepFlowPolicy"
+
+
+def test_defaults_are_the_papers():
+    cfg = OneStepFlowConfig()
+    assert (cfg.n_obs_steps, cfg.horizon) == (2, 16)
+    assert (cfg.n_layers, cfg.n_heads, cfg.dim_model, cfg.timestep_embed_dim) == (12, 8, 768, 128)
+    assert cfg.optimizer_lr == 5e-5 and cfg.ema_decay == 0.9999
+    assert cfg.num_inference_steps == 1
+    assert cfg.push_to_hub is False
+    assert cfg.vision_backbone == "resnet18" and cfg.use_group_norm and cfg.pretrained_backbone_weights is None
+    assert (cfg.flow_batch_ratio, cfg.recursive_steps, cfg.anchor_ratio, cfg.residual_clamp) == (0.75, 2, 0.2, 5.0)
+    assert (cfg.freq_weight, cfg.focal_alpha, cfg.mask_sigma) == (0.2, 2.0, 0.3)
+    assert (cfg.cfm_margin, cfg.cfm_weight) == (0.4, 0.1)
+    assert cfg.use_rcaf and cfg.use_dtfc and cfg.use_cfm and cfg.consistency_target == "rcaf"
+    assert cfg.get_optimizer_preset().lr == 5e-5
+    assert type(cfg.get_optimizer_preset()).__name__ == "AdamWConfig"
+    assert cfg.get_scheduler_preset().peak_lr == cfg.optimizer_lr
+
+
+def test_cpu_preset_changes_size_only():
+    cpu = OneStepFlowConfig.cpu_preset()
+    assert (cpu.n_layers, cpu.n_heads, cpu.dim_model) == (4, 4, 256)
+    assert cpu.anchor_ratio == OneStepFlowConfig().anchor_ratio
+
+
+def test_delta_indices():
+    cfg = OneStepFlowConfig(n_obs_steps=2, horizon=16)
+    assert cfg.observation_delta_indices == [-1, 0]
+    assert cfg.action_delta_indices == list(range(16))
+    assert cfg.reward_delta_indices is None
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("anchor_ratio", 0.0),
+        ("anchor_ratio", 1.0),
+        ("anchor_ratio", -0.2),
+        ("recursive_steps", 0),
+        ("residual_clamp", 0.0),
+        ("residual_clamp", -1.0),
+        ("flow_batch_ratio", 0.0),
+        ("flow_batch_ratio", 1.0),
+        ("n_action_steps", 17),
+        ("n_heads", 7),
+        ("num_inference_steps", 0),
+        ("ema_decay", 1.0),
+        ("consistency_target", "shortcut"),
+        ("mask_sigma", 0.0),
+        ("focal_alpha", -1.0),
+        ("cfm_margin", -0.1),
+        ("dt_min", 0.0),
+        ("dropout", 1.0),
+        ("horizon", 0),
+        ("timestep_embed_dim", 127),
+        ("vision_backbone", "vit_b_16"),
+        ("pretrained_backbone_weights", "imagenet"),
+        ("crop_shape", (0, 10)),
+        ("on_nonfinite_action", "ignore"),
+        ("optimizer_lr", float("nan")),
+    ],
+)
+def test_invalid_values_name_field_and_value(field, value):
+    with pytest.raises(ValueError) as err:
+        OneStepFlowConfig(**{field: value})
+    assert f"OneStepFlowConfig.{field}" in str(err.value)
+    assert repr(value) in str(err.value) or str(value) in str(err.value)
+
+
+def test_validate_features_requires_action_and_an_input():
+    cfg = OneStepFlowConfig(input_features={"observation.state": PolicyFeature(FeatureType.STATE, (4,))})
+    with pytest.raises(ValueError, match="'action' output feature"):
+        cfg.validate_features()
+    cfg = OneStepFlowConfig(output_features={"action": PolicyFeature(FeatureType.ACTION, (3,))})
+    with pytest.raises(ValueError, match="at least one of"):
+        cfg.validate_features()
+
+
+def test_validate_features_rejects_mismatched_cameras_and_oversized_crop():
+    base = {"output_features": {"action": PolicyFeature(FeatureType.ACTION, (3,))}}
+    cfg = OneStepFlowConfig(
+        input_features={
+            "observation.images.a": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+            "observation.images.b": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
+        },
+        **base,
+    )
+    with pytest.raises(ValueError, match="share one shape"):
+        cfg.validate_features()
+    cfg = OneStepFlowConfig(
+        input_features={"observation.images.a": PolicyFeature(FeatureType.VISUAL, (3, 32, 32))},
+        crop_shape=(40, 40),
+        **base,
+    )
+    with pytest.raises(ValueError, match="crop_shape"):
+        cfg.validate_features()
+
+
+def test_min_batch_size():
+    assert OneStepFlowConfig().min_batch_size() == 3  # round(3 * 0.75) = 2 flow + 1 consistency
+    assert OneStepFlowConfig(use_rcaf=False, use_cfm=False, use_dtfc=False).min_batch_size() == 1

@@ -1,0 +1,371 @@
+"""OneStepFlowPolicy: 1-NFE inference, action queue, EMA teacher, objective wiring, save/load."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file
+
+from lerobot_onestep import OneStepFlowConfig
+from lerobot_onestep import losses
+from lerobot_onestep.modeling_onestep_flow import OneStepFlowPolicy
+
+from conftest import ACTION_DIM, IMAGE_SHAPE, STATE_DIM, TINY_MODEL, make_batch
+
+PLAIN_FM = {"use_rcaf": False, "use_dtfc": False, "use_cfm": False}
+
+
+def make_policy(features, seed: int = 0, **overrides) -> OneStepFlowPolicy:
+    torch.manual_seed(seed)
+    cfg = OneStepFlowConfig(**features, **{**TINY_MODEL, **overrides})
+    return OneStepFlowPolicy(cfg)
+
+
+def randomise_heads(policy: OneStepFlowPolicy, seed: int = 0) -> None:
+    """Make the zero-initialised output layers non-zero (in student and EMA) so outputs carry signal."""
+    g = torch.Generator().manual_seed(seed)
+    for model in (policy.model, policy.ema_model):
+        with torch.no_grad():
+            for name, p in model.ditx.named_parameters():
+                if "adaln" in name or "head" in name:
+                    p.copy_(torch.randn(p.shape, generator=g) * 0.1)
+
+
+def count_calls(module: torch.nn.Module) -> list[int]:
+    calls = [0]
+    module.register_forward_hook(lambda *_: calls.__setitem__(0, calls[0] + 1))
+    return calls
+
+
+def single_frame(batch_size: int = 1, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "observation.state": torch.randn(batch_size, STATE_DIM, generator=g),
+        "observation.images.top": torch.rand(batch_size, *IMAGE_SHAPE, generator=g),
+        # keys LeRobot's preprocessor leaves in the batch
+        "action": None,
+        "task": ["reach"] * batch_size,
+        "robot_type": "",
+    }
+
+
+# ========= inference =========
+
+
+@pytest.mark.parametrize("nfe", [1, 2, 4, 10])
+def test_nfe_network_calls_per_chunk(features, nfe):
+    policy = make_policy(features, num_inference_steps=nfe).eval()
+    ditx_calls = count_calls(policy.ema_model.ditx)  # acting uses the EMA weights by default
+    student_calls = count_calls(policy.model.ditx)
+    encoder_calls = count_calls(policy.ema_model.encoder)
+    chunk = policy.predict_action_chunk(single_frame(2))
+    assert chunk.shape == (2, policy.config.n_action_steps, ACTION_DIM)
+    assert ditx_calls[0] == nfe and encoder_calls[0] == 1 and student_calls[0] == 0
+
+
+def test_one_step_is_x0_plus_velocity_at_t0_dt1(features):
+    policy = make_policy(features).eval()
+    randomise_heads(policy)
+    frame = single_frame(3)
+    noise = torch.randn(3, policy.config.horizon, ACTION_DIM)
+    window = policy._observation_window(frame)
+    cond = policy.ema_model.encode(window)
+    with torch.no_grad():
+        v = policy.ema_model.velocity(noise, torch.zeros(3), torch.ones(3), cond)
+    expected = (noise + v)[:, : policy.config.n_action_steps]
+    torch.testing.assert_close(policy.predict_action_chunk(frame, noise=noise), expected)
+
+
+def test_plain_flow_matching_samples_with_instantaneous_velocity(features):
+    policy = make_policy(features, **PLAIN_FM).eval()
+    seen = []
+    policy.ema_model.ditx.register_forward_hook(lambda m, args, out: seen.append(args[2].clone()))
+    policy.predict_action_chunk(single_frame(1))
+    assert torch.equal(seen[0], torch.zeros(1))  # never trained with dt > 0
+
+
+def test_select_action_queue_calls_network_once_per_chunk(features):
+    policy = make_policy(features, n_action_steps=4).eval()
+    calls = count_calls(policy.ema_model.ditx)
+    actions = [policy.select_action(single_frame(2, seed=k)) for k in range(8)]
+    assert all(a.shape == (2, ACTION_DIM) for a in actions)
+    assert calls[0] == 2
+    policy.reset()
+    policy.select_action(single_frame(2))
+    assert calls[0] == 3
+
+
+def test_select_action_uses_observation_history(features):
+    policy = make_policy(features, n_action_steps=1).eval()
+    windows = []
+    policy.ema_model.encoder.register_forward_pre_hook(lambda m, a: windows.append(a[0]["observation.state"].clone()))
+    f0, f1 = single_frame(1, seed=0), single_frame(1, seed=1)
+    policy.select_action(f0)
+    policy.select_action(f1)
+    # first call: the first frame fills the whole window; second call: [previous, current]
+    torch.testing.assert_close(windows[0][:, 0], f0["observation.state"])
+    torch.testing.assert_close(windows[0][:, 1], f0["observation.state"])
+    torch.testing.assert_close(windows[1][:, 0], f0["observation.state"])
+    torch.testing.assert_close(windows[1][:, 1], f1["observation.state"])
+
+
+def test_same_noise_gives_same_actions(features):
+    policy = make_policy(features).eval()
+    randomise_heads(policy)
+    noise = torch.randn(1, policy.config.horizon, ACTION_DIM)
+    a = policy.predict_action_chunk(single_frame(1), noise=noise)
+    b = policy.predict_action_chunk(single_frame(1), noise=noise)
+    assert torch.equal(a, b)
+
+
+def test_missing_feature_and_bad_shape_and_nan_raise(features):
+    policy = make_policy(features).eval()
+    frame = single_frame(1)
+    del frame["observation.images.top"]
+    with pytest.raises(ValueError, match="missing input feature 'observation.images.top'"):
+        policy.select_action(frame)
+    frame = single_frame(1)
+    frame["observation.state"] = torch.randn(1, STATE_DIM + 1)
+    with pytest.raises(ValueError, match="'observation.state' has shape"):
+        policy.select_action(frame)
+    frame = single_frame(1)
+    frame["observation.state"][0, 1] = float("nan")
+    with pytest.raises(ValueError, match="'observation.state' contains NaN"):
+        policy.select_action(frame)
+
+
+def test_nonfinite_network_output_never_reaches_the_robot(features):
+    policy = make_policy(features, n_action_steps=1).eval()
+    policy.select_action(single_frame(1))
+    with torch.no_grad():
+        policy.ema_model.ditx.head.bias.fill_(float("nan"))
+    with pytest.raises(RuntimeError, match="non-finite action"):
+        policy.select_action(single_frame(1))
+
+
+def test_nonfinite_output_holds_last_action_when_asked(features):
+    policy = make_policy(features, n_action_steps=1, on_nonfinite_action="hold").eval()
+    first = policy.select_action(single_frame(1))
+    with torch.no_grad():
+        policy.ema_model.ditx.head.bias.fill_(float("inf"))
+    held = policy.select_action(single_frame(1))
+    assert torch.equal(held, first)
+
+
+# ========= EMA teacher =========
+
+
+def test_ema_is_owned_frozen_and_left_out_of_the_optimizer(features):
+    policy = make_policy(features)
+    optim_ids = {id(p) for p in policy.get_optim_params()}
+    assert all(not p.requires_grad for p in policy.ema_model.parameters())
+    assert not optim_ids & {id(p) for p in policy.ema_model.parameters()}
+    assert optim_ids == {id(p) for p in policy.model.parameters()}
+    assert any(k.startswith("ema_model.") for k in policy.state_dict())
+    policy.train()
+    assert not policy.ema_model.training and policy.model.training
+
+
+def test_ema_update_follows_warmed_up_decay(features):
+    policy = make_policy(features, ema_decay=0.9999)
+    student = policy.model.ditx.action_in.weight
+    ema = policy.ema_model.ditx.action_in.weight
+    before = ema.detach().clone()
+    with torch.no_grad():
+        student.add_(1.0)
+    assert policy.current_ema_decay() == pytest.approx(1 / 10)  # (1 + 0) / (10 + 0)
+    policy.update()
+    torch.testing.assert_close(ema, 0.1 * before + 0.9 * student.detach())
+    assert int(policy.optimizer_step) == 1
+    assert policy.current_ema_decay() == pytest.approx(2 / 11)
+    policy.optimizer_step.fill_(10**7)
+    assert policy.current_ema_decay() == pytest.approx(0.9999)
+
+
+def test_ema_without_warmup_uses_constant_decay(features):
+    policy = make_policy(features, ema_decay=0.5, ema_warmup=False)
+    assert policy.current_ema_decay() == 0.5
+
+
+# ========= training =========
+
+
+def test_forward_returns_loss_and_diagnostics_and_leaves_batch_unchanged(features):
+    policy = make_policy(features).train()
+    batch = make_batch()
+    snapshot = {k: v.clone() for k, v in batch.items()}
+    loss, info = policy.forward(batch)
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    assert set(batch) == set(snapshot) and all(torch.equal(batch[k], snapshot[k]) for k in batch)
+    expected = {
+        "loss_flow", "loss_dtfc", "dtfc_alpha_curr", "loss_rcaf", "rcaf_xi_max", "rcaf_xi_clamped_frac",
+        "cfm_l_neg_mean", "cfm_hinge_active_frac", "spec_rel_err_low", "spec_rel_err_high", "loss_total",
+    }
+    assert expected <= set(info) and all(isinstance(v, float) for v in info.values())
+    loss.backward()
+    assert all(p.grad is None for p in policy.ema_model.parameters())
+
+
+def test_all_switches_off_is_plain_flow_matching(features):
+    policy = make_policy(features, **PLAIN_FM).train()
+    randomise_heads(policy)
+    batch = make_batch()
+    torch.manual_seed(123)
+    loss, info = policy.forward(batch)
+    assert set(info) == {"loss_flow", "spec_rel_err_low", "spec_rel_err_high", "loss_total"}
+
+    # The same computation by hand: Eq. 3 with x_t on the OT path, dt = 0, whole batch.
+    torch.manual_seed(123)
+    x1 = batch["action"]
+    cond = policy.model.encode(policy._observation_window(batch))
+    x0 = torch.randn_like(x1)
+    t = torch.rand(x1.shape[0])
+    x_t = (1 - t)[:, None, None] * x0 + t[:, None, None] * x1
+    v = policy.model.velocity(x_t, t, torch.zeros_like(t), cond)
+    torch.testing.assert_close(loss, F.mse_loss(v, x1 - x0))
+
+
+def test_objective_sums_the_three_losses(features, monkeypatch):
+    policy = make_policy(features, freq_warmup_steps=0).train()
+    parts = {}
+    for name in ("cfm_loss", "dtfc_loss", "rcaf_loss"):
+        original = getattr(losses, name)
+
+        def wrapped(*args, _original=original, _name=name, **kwargs):
+            parts[_name] = _original(*args, **kwargs)
+            return parts[_name]
+
+        monkeypatch.setattr(losses, name, wrapped)
+    loss, _ = policy.forward(make_batch())
+    cfg = policy.config
+    expected = parts["rcaf_loss"] + parts["cfm_loss"] + cfg.freq_weight * 1.0 * parts["dtfc_loss"]
+    torch.testing.assert_close(loss, expected)
+
+
+def test_student_calls_are_batched_into_one_ditx_call(features):
+    policy = make_policy(features).train()
+    student = count_calls(policy.model.ditx)
+    teacher = count_calls(policy.ema_model.ditx)
+    encoder = count_calls(policy.model.encoder)
+    policy.forward(make_batch(batch_size=8))
+    assert student[0] == 1 and encoder[0] == 1
+    assert teacher[0] == 1 + policy.config.recursive_steps  # v_long + the N-step tail
+
+
+def test_batch_split_sizes(features):
+    policy = make_policy(features).train()
+    sizes = []
+    policy.model.ditx.register_forward_pre_hook(lambda m, a: sizes.append(a[0].shape[0]))
+    policy.forward(make_batch(batch_size=8))
+    # 6 flow samples at t_a and t_b (DTFC) + 2 consistency samples, one call
+    assert sizes == [6 + 6 + 2]
+
+
+def test_padded_steps_do_not_contribute(features):
+    policy = make_policy(features).train()
+    # Pointwise velocity fields: no attention across steps, so only the losses' masks can leak padding.
+    for model in (policy.model, policy.ema_model):
+        model.velocity = lambda x, t, dt, cond: 0.5 * x + t[:, None, None] + cond.mean() * 0
+    batch = make_batch(batch_size=8)
+    batch["action_is_pad"][::2, 10:] = True
+    torch.manual_seed(7)
+    loss_a, _ = policy.forward(batch)
+    corrupted = dict(batch)
+    corrupted["action"] = batch["action"].clone()
+    corrupted["action"][batch["action_is_pad"]] = 1e3
+    torch.manual_seed(7)
+    loss_b, _ = policy.forward(corrupted)
+    torch.testing.assert_close(loss_a, loss_b)
+    # and the padding mask does matter when steps are real
+    batch["action_is_pad"][:] = False
+    torch.manual_seed(7)
+    loss_c, _ = policy.forward(corrupted)
+    assert loss_c > 10 * loss_a
+
+
+def test_maniflow_target_option(features):
+    policy = make_policy(features, consistency_target="maniflow").train()
+    loss, info = policy.forward(make_batch())
+    assert torch.isfinite(loss) and "loss_maniflow" in info and "rcaf_xi_max" not in info
+
+
+def test_batch_too_small_to_split_raises(features):
+    policy = make_policy(features).train()
+    with pytest.raises(ValueError, match="batch of at least 3"):
+        policy.forward(make_batch(batch_size=2))
+
+
+def test_forward_rejects_bad_actions(features):
+    policy = make_policy(features).train()
+    batch = make_batch()
+    batch["action"] = batch["action"][:, :5]
+    with pytest.raises(ValueError, match="'action' has shape"):
+        policy.forward(batch)
+    batch = make_batch()
+    batch["action"][0, 0, 0] = float("inf")
+    with pytest.raises(ValueError, match="'action' contains NaN or inf"):
+        policy.forward(batch)
+
+
+def test_curriculum_counts_optimizer_steps(features):
+    policy = make_policy(features, freq_warmup_steps=4)
+    assert policy.curriculum_alpha() == 0.0
+    for _ in range(2):
+        policy.update()
+    assert policy.curriculum_alpha() == 0.5
+    _, info = policy.train().forward(make_batch())
+    assert info["dtfc_alpha_curr"] == 0.5
+    for _ in range(5):
+        policy.update()
+    assert policy.curriculum_alpha() == 1.0
+
+
+def test_training_reduces_the_loss(state_features):
+    torch.manual_seed(0)
+    cfg = OneStepFlowConfig(**state_features, **TINY_MODEL, freq_warmup_steps=10)
+    policy = OneStepFlowPolicy(cfg).train()
+    opt = torch.optim.AdamW(policy.get_optim_params(), lr=3e-3)
+    batch = make_batch(batch_size=16, with_image=False)
+    batch["action"] = batch["observation.state"][:, -1:, :ACTION_DIM].repeat(1, cfg.horizon, 1)
+    first = []
+    for step in range(60):
+        loss, info = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        policy.update()
+        first.append(info["loss_flow"])
+    assert sum(first[-10:]) / 10 < 0.5 * sum(first[:10]) / 10
+
+
+# ========= save / load =========
+
+
+def test_save_load_roundtrip_keeps_weights_ema_counter_and_actions(features, tmp_path):
+    policy = make_policy(features)
+    randomise_heads(policy)
+    for _ in range(3):
+        policy.update()
+    policy.save_pretrained(tmp_path)
+    loaded = OneStepFlowPolicy.from_pretrained(tmp_path)
+    saved = load_file(tmp_path / "model.safetensors")
+    assert set(loaded.state_dict()) == set(policy.state_dict()) == set(saved)
+    for key, value in loaded.state_dict().items():
+        assert torch.equal(value, saved[key]), key
+    assert int(loaded.optimizer_step) == 3 and loaded.curriculum_alpha() == policy.curriculum_alpha()
+    noise = torch.randn(1, policy.config.horizon, ACTION_DIM)
+    policy.eval()
+    torch.testing.assert_close(
+        loaded.predict_action_chunk(single_frame(1), noise=noise),
+        policy.predict_action_chunk(single_frame(1), noise=noise),
+        rtol=0,
+        atol=0,
+    )
+
+
+def test_paper_size_default_instantiates(state_features):
+    policy = OneStepFlowPolicy(OneStepFlowConfig(**state_features, device="cpu"))
+    n = sum(p.numel() for p in policy.model.parameters())
+    assert len(policy.model.ditx.blocks) == 12 and policy.model.ditx.action_in.out_features == 768
+    assert 100e6 < n < 200e6

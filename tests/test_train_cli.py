@@ -1,0 +1,100 @@
+"""End to end through LeRobot's own `lerobot-train` CLI: train, resume, load the checkpoint."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+from lerobot.utils.import_utils import register_third_party_plugins
+
+from conftest import ACTION_DIM, lerobot_cli, run_cli
+
+pytestmark = pytest.mark.slow
+
+# What LeRobot's CLIs do at start-up: import every installed `lerobot_policy_*` distribution.
+register_third_party_plugins()
+
+DIAGNOSTICS = (
+    "loss_flow", "loss_dtfc", "dtfc_alpha_curr", "loss_rcaf", "rcaf_xi_max", "rcaf_xi_clamped_frac",
+    "cfm_l_neg_mean", "cfm_hinge_active_frac", "spec_rel_err_low", "spec_rel_err_high",
+)
+
+
+@pytest.fixture(scope="module")
+def trained(image_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "run"
+    args = [
+        lerobot_cli("lerobot-train"),
+        "--policy.type=onestep_flow",
+        "--dataset.repo_id=local/onestep_test",
+        f"--dataset.root={image_dataset}",
+        f"--output_dir={out}",
+        "--steps=4",
+        "--save_freq=2",
+        "--log_freq=1",
+        "--batch_size=8",
+        "--num_workers=0",
+        "--policy.device=cpu",
+        "--policy.n_layers=2",
+        "--policy.n_heads=2",
+        "--policy.dim_model=32",
+        "--policy.freq_warmup_steps=4",
+        "--wandb.enable=false",
+    ]
+    proc = run_cli(args, cwd=out.parent)
+    return out, proc.stdout + proc.stderr
+
+
+def test_train_writes_checkpoint_and_logs_diagnostics(trained):
+    out, log = trained
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"):
+        assert (ckpt / name).exists(), name
+    assert json.loads((ckpt / "config.json").read_text())["type"] == "onestep_flow"
+    for key in DIAGNOSTICS:
+        assert f"{key}:" in log, f"diagnostic {key} missing from the lerobot-train log"
+    # the curriculum counter in the checkpoint equals the optimizer steps taken
+    assert int(load_file(ckpt / "model.safetensors")["optimizer_step"]) == 4
+
+
+def test_checkpoint_loads_exactly_and_acts(trained):
+    out, _ = trained
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    policy = get_policy_class("onestep_flow").from_pretrained(ckpt)
+    saved = load_file(ckpt / "model.safetensors")
+    assert set(policy.state_dict()) == set(saved)
+    for key, value in policy.state_dict().items():
+        assert torch.equal(value, saved[key]), key
+    again = get_policy_class("onestep_flow").from_pretrained(ckpt)
+
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    frame = {
+        "observation.state": torch.zeros(4),
+        "observation.images.top": torch.full((3, 32, 32), 0.5),
+        "task": "reach",
+    }
+    noise = torch.randn(1, policy.config.horizon, ACTION_DIM)
+    chunks = [post(p.predict_action_chunk(pre(dict(frame)), noise=noise)) for p in (policy, again)]
+    assert chunks[0].shape == (1, policy.config.n_action_steps, ACTION_DIM)
+    assert torch.equal(chunks[0], chunks[1]) and torch.isfinite(chunks[0]).all()
+    policy.reset()
+    action = post(policy.select_action(pre(dict(frame))))
+    assert action.shape == (1, ACTION_DIM)
+
+
+def test_resume_from_train_config(trained):
+    out, _ = trained
+    config_path = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    proc = run_cli(
+        [lerobot_cli("lerobot-train"), f"--config_path={config_path}", "--resume=true", "--steps=6"], cwd=out.parent
+    )
+    log = proc.stdout + proc.stderr
+    assert "step:5" in log and "step:6" in log and "step:1 " not in log
+    resumed = out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors"
+    # EMA teacher and curriculum continue from the checkpoint rather than restarting
+    assert int(load_file(resumed)["optimizer_step"]) == 6
+    assert "dtfc_alpha_curr:1.000" in log
