@@ -74,6 +74,44 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         self.register_buffer("optimizer_step", torch.zeros((), dtype=torch.long))
         self.reset()
 
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        """Load model.safetensors strictly: a key or shape that differs from the config is an error.
+
+        LeRobot's default (strict=False) only logs missing keys, which would leave random weights in a
+        policy about to drive a robot. Only the safetensors file is read (no pickle).
+        """
+        from safetensors.torch import load_file
+
+        try:
+            state = load_file(model_file, device="cpu")
+        except Exception as err:  # corrupt or truncated file
+            raise ValueError(f"Could not read the onestep_flow checkpoint {model_file}: {err}") from err
+        expected = model.state_dict()
+        missing = sorted(set(expected) - set(state))
+        unexpected = sorted(set(state) - set(expected))
+        mismatched = [
+            f"{k}: checkpoint {tuple(state[k].shape)} vs config {tuple(expected[k].shape)}"
+            for k in sorted(set(state) & set(expected))
+            if state[k].shape != expected[k].shape
+        ]
+        if missing or unexpected or mismatched:
+            def head(items: list[str]) -> str:
+                return ", ".join(items[:5]) + (f" (+{len(items) - 5} more)" if len(items) > 5 else "")
+
+            problems = [
+                f"{label} {len(items)}: {head(items)}"
+                for label, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatches", mismatched))
+                if items
+            ]
+            raise ValueError(
+                f"The checkpoint {model_file} does not match its onestep_flow config: "
+                + "; ".join(problems)
+                + ". Was config.json edited, or saved by another policy or version?"
+            )
+        model.load_state_dict(state, strict=True)
+        return model  # from_pretrained moves it to config.device
+
     def get_optim_params(self):
         return self.model.parameters()
 

@@ -369,3 +369,33 @@ def test_paper_size_default_instantiates(state_features):
     n = sum(p.numel() for p in policy.model.parameters())
     assert len(policy.model.ditx.blocks) == 12 and policy.model.ditx.action_in.out_features == 768
     assert 100e6 < n < 200e6
+
+
+def test_checkpoint_with_mismatched_shapes_fails_clearly(features, tmp_path):
+    import json
+
+    make_policy(features).save_pretrained(tmp_path)
+    config = json.loads((tmp_path / "config.json").read_text())
+    config["horizon"] = 8  # the saved weights were made for horizon 16
+    config["n_action_steps"] = 8
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match=r"shape mismatches .*ditx.action_pos"):
+        OneStepFlowPolicy.from_pretrained(tmp_path)
+
+
+def test_checkpoint_with_missing_keys_fails_clearly(features, tmp_path):
+    from safetensors.torch import save_file
+
+    make_policy(features).save_pretrained(tmp_path)
+    state = load_file(tmp_path / "model.safetensors")
+    del state["ema_model.ditx.head.weight"]
+    save_file(state, tmp_path / "model.safetensors")
+    with pytest.raises(ValueError, match=r"missing 1: ema_model.ditx.head.weight"):
+        OneStepFlowPolicy.from_pretrained(tmp_path)
+
+
+def test_corrupt_checkpoint_fails_clearly(features, tmp_path):
+    make_policy(features).save_pretrained(tmp_path)
+    (tmp_path / "model.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(ValueError, match="Could not read the onestep_flow checkpoint"):
+        OneStepFlowPolicy.from_pretrained(tmp_path)
