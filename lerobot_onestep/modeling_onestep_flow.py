@@ -339,7 +339,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         )
         v_a = v_all[:n_flow]
 
-        # 6. Losses (Eq. 11): L_RCAF + L_CFM + lambda_freq * alpha_curr * L_DTFC.
+        # 6. Losses (Eq. 12): L_RCAF + L_CFM + lambda_freq * alpha_curr * L_DTFC.
         if cfg.use_cfm:
             loss_flow = losses.cfm_loss(v_a, v_true_f, margin=cfg.cfm_margin, weight=cfg.cfm_weight, valid=valid_f)
             with torch.no_grad():
