@@ -72,6 +72,11 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         # Optimizer steps taken so far; drives the EMA warm-up and the DTFC curriculum, and is saved in
         # the state dict so a resumed run continues both.
         self.register_buffer("optimizer_step", torch.zeros((), dtype=torch.long))
+        # Seed of the training noise (x0, t, spans). Each step's generator is seeded from (noise_seed,
+        # optimizer_step, rank), so a resumed run draws the same noise as an uninterrupted one whatever
+        # the data loader consumed from the global RNG. Drawn from the global RNG (lerobot-train seeds it).
+        self.register_buffer("noise_seed", torch.randint(0, 2**62, (), dtype=torch.long))
+        self._generators: dict[torch.device, torch.Generator] = {}
         self.reset()
 
     @classmethod
@@ -145,6 +150,18 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         for ema_buf, buf in zip(self.ema_model.buffers(), self.model.buffers(), strict=True):
             ema_buf.copy_(buf)
         self.optimizer_step += 1
+
+    def training_generator(self, device: torch.device) -> torch.Generator:
+        """The generator of this optimizer step's training noise on `device` (see `noise_seed`)."""
+        device = torch.device(device)
+        generator = self._generators.get(device)
+        if generator is None:
+            generator = self._generators[device] = torch.Generator(device=device)
+        distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
+        rank = torch.distributed.get_rank() if distributed else 0
+        step = int(self.optimizer_step.item())
+        generator.manual_seed((int(self.noise_seed.item()) + 1_000_003 * step + 7919 * rank) % 2**63)
+        return generator
 
     def curriculum_alpha(self) -> float:
         """DTFC curriculum alpha_curr = min(1, step / freq_warmup_steps) in optimizer steps."""
@@ -281,7 +298,8 @@ class OneStepFlowPolicy(PreTrainedPolicy):
 
         # 1. Encode observations once; every student call below reuses these tokens.
         cond = self.model.encode(window)
-        x0 = torch.randn_like(x1)
+        gen = self.training_generator(device)
+        x0 = torch.randn(x1.shape, generator=gen, device=device, dtype=x1.dtype)
 
         # 2. Partition the batch into the flow part (F) and the consistency part (C).
         n_flow = flow_part_size(b, cfg.flow_batch_ratio) if cfg.uses_consistency else b
@@ -290,11 +308,11 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         v_true_f = x1_f - x0_f
 
         # 3. Flow part: x_a on the OT path at t_a ~ U[0, 1]; DTFC's x_b on the same path at t_b.
-        t_a = torch.rand(n_flow, device=device)
+        t_a = torch.rand(n_flow, generator=gen, device=device)
         x_a = (1 - t_a)[:, None, None] * x0_f + t_a[:, None, None] * x1_f
         inputs_x, inputs_t, inputs_dt, inputs_cond = [x_a], [t_a], [torch.zeros_like(t_a)], [cond[flow]]
         if cfg.use_dtfc:
-            t_b = torch.rand(n_flow, device=device)
+            t_b = torch.rand(n_flow, generator=gen, device=device)
             x_b = x_a + (t_b - t_a)[:, None, None] * v_true_f
             inputs_x.append(x_b), inputs_t.append(t_b), inputs_dt.append(torch.zeros_like(t_b))
             inputs_cond.append(cond[flow])
@@ -311,8 +329,8 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                 return self.ema_model.velocity(x, t, dt, teacher_cond)
 
             if cfg.consistency_target == "rcaf":
-                span = cfg.dt_min + (1 - cfg.dt_min) * torch.rand(n_cons, device=device)
-                t_s = (1 - span) * torch.rand(n_cons, device=device)
+                span = cfg.dt_min + (1 - cfg.dt_min) * torch.rand(n_cons, generator=gen, device=device)
+                t_s = (1 - span) * torch.rand(n_cons, generator=gen, device=device)
                 x_s, v_target_c, xi = losses.rcaf_target(
                     teacher,
                     x0_c,
@@ -328,8 +346,8 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                 info["rcaf_xi_clamped_frac"] = (xi_abs >= cfg.residual_clamp).float().mean().item()
             else:
                 grid = torch.tensor(MANIFLOW_TIME_GRID, device=device)
-                t_s = grid[torch.randint(len(grid), (n_cons,), device=device)]
-                span = torch.rand(n_cons, device=device)
+                t_s = grid[torch.randint(len(grid), (n_cons,), generator=gen, device=device)]
+                span = torch.rand(n_cons, generator=gen, device=device)
                 x_s, v_target_c = losses.maniflow_target(teacher, x0_c, x1_c, t_s, span)
             inputs_x.append(x_s), inputs_t.append(t_s), inputs_dt.append(span), inputs_cond.append(cond[cons])
 

@@ -211,16 +211,15 @@ def test_all_switches_off_is_plain_flow_matching(features):
     policy = make_policy(features, **PLAIN_FM).train()
     randomise_heads(policy)
     batch = make_batch()
-    torch.manual_seed(123)
     loss, info = policy.forward(batch)
     assert set(info) == {"loss_flow", "spec_rel_err_low", "spec_rel_err_high", "loss_total"}
 
     # The same computation by hand: Eq. 3 with x_t on the OT path, dt = 0, whole batch.
-    torch.manual_seed(123)
     x1 = batch["action"]
     cond = policy.model.encode(policy._observation_window(batch))
-    x0 = torch.randn_like(x1)
-    t = torch.rand(x1.shape[0])
+    gen = policy.training_generator(x1.device)
+    x0 = torch.randn(x1.shape, generator=gen)
+    t = torch.rand(x1.shape[0], generator=gen)
     x_t = (1 - t)[:, None, None] * x0 + t[:, None, None] * x1
     v = policy.model.velocity(x_t, t, torch.zeros_like(t), cond)
     torch.testing.assert_close(loss, F.mse_loss(v, x1 - x0))
@@ -288,6 +287,19 @@ def test_maniflow_target_option(features):
     policy = make_policy(features, consistency_target="maniflow").train()
     loss, info = policy.forward(make_batch())
     assert torch.isfinite(loss) and "loss_maniflow" in info and "rcaf_xi_max" not in info
+
+
+def test_training_noise_is_a_function_of_seed_and_step(features):
+    policy = make_policy(features).train()
+    batch = make_batch()
+    torch.manual_seed(1)
+    a, _ = policy.forward(batch)
+    torch.manual_seed(2)  # the global RNG (data loader, crops) does not change the training noise
+    b, _ = policy.forward(batch)
+    assert torch.equal(a, b)
+    policy.update()
+    c, _ = policy.forward(batch)
+    assert not torch.equal(a, c)
 
 
 def test_batch_too_small_to_split_raises(features):
