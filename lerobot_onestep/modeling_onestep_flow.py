@@ -120,6 +120,14 @@ class OneStepFlowPolicy(PreTrainedPolicy):
     def get_optim_params(self):
         return self.model.parameters()
 
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        """The Hub model card written by `push_to_hub` (method, config, data, benchmarks, citation)."""
+        from .hub import make_model_card
+
+        return make_model_card(
+            self.config, dataset_repo_id, license=license, tags=tags, cfg=cfg, dataset_meta=dataset_meta
+        )
+
     def reset(self):
         """Clear the observation and action queues; LeRobot calls this on every env reset."""
         self._obs_queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self.model.encoder.input_keys}
@@ -197,7 +205,9 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                     f"Input feature '{key}' has shape {tuple(value.shape)}; expected (B, {n_obs}, "
                     f"{', '.join(map(str, shape))}) or (B, {', '.join(map(str, shape))})."
                 )
-            if not torch.isfinite(value).all():
+            # A data-dependent check would split a compiled predict_action_chunk into several graphs;
+            # under torch.compile, select_action has already checked the frame and checks the output.
+            if not torch.compiler.is_compiling() and not torch.isfinite(value).all():
                 raise ValueError(f"Input feature '{key}' contains NaN or inf values.")
             window[key] = value
         return window
