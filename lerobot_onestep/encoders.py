@@ -12,7 +12,7 @@ import torchvision
 from torch import Tensor, nn
 from torchvision.transforms import CenterCrop, RandomCrop
 
-from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
+from lerobot.configs.types import FeatureType
 
 from .configuration_onestep_flow import OneStepFlowConfig
 
@@ -65,7 +65,7 @@ class ObservationEncoder(nn.Module):
         self.vector_keys: list[str] = []
         self.vector_proj = nn.ModuleDict()
         for key, ft in (config.input_features or {}).items():
-            if key in (OBS_STATE, OBS_ENV_STATE) or (ft.type.value in ("STATE", "ENV")):
+            if ft.type in (FeatureType.STATE, FeatureType.ENV):
                 self.vector_keys.append(key)
                 self.vector_proj[_module_key(key)] = nn.Linear(ft.shape[0], d)
         self.image_keys = list(config.image_features)

@@ -179,13 +179,26 @@ class OneStepFlowPolicy(PreTrainedPolicy):
 
     # ========= input checking =========
 
-    def _observation_window(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+    def _observation_window(self, batch: dict[str, Tensor], reject_unknown: bool = False) -> dict[str, Tensor]:
         """Pick the policy's inputs out of `batch` and give each a time axis of n_obs_steps.
 
         Accepts a window (B, n_obs_steps, *shape) or a single frame (B, *shape), which is repeated
-        over the window as at the start of an episode. Extra keys (`task`, `action: None`, ...) are
-        ignored. Missing keys, wrong shapes and non-finite values raise a ValueError naming the key.
+        over the window as at the start of an episode. Non-observation keys (`task`, `action: None`,
+        ...) are ignored. Missing keys, wrong shapes and non-finite values raise a ValueError naming
+        the key; with `reject_unknown`, so does an `observation.*` key the policy was not trained on
+        (at inference that is a robot or env that differs from the training data).
         """
+        if reject_unknown:
+            unknown = [
+                k for k in batch
+                if k.startswith("observation.") and k not in self.config.input_features and not k.endswith("_is_pad")
+            ]
+            if unknown:
+                raise ValueError(
+                    f"onestep_flow got observation features it was not trained on: {sorted(unknown)} "
+                    f"(configured inputs: {self.model.encoder.input_keys}). Remove them or rename them "
+                    "to the training keys (e.g. with --rename_map)."
+                )
         window = {}
         n_obs = self.config.n_obs_steps
         for key in self.model.encoder.input_keys:
@@ -254,7 +267,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """One action (B, action_dim) per call; the network runs once every `n_action_steps` calls."""
-        frame = self._observation_window(batch)  # validates; each value (B, n_obs, ...)
+        frame = self._observation_window(batch, reject_unknown=True)  # validates; each (B, n_obs, ...)
         for key, value in frame.items():
             queue = self._obs_queues[key]
             latest = value[:, -1]

@@ -411,3 +411,20 @@ def test_corrupt_checkpoint_fails_clearly(features, tmp_path):
     (tmp_path / "model.safetensors").write_bytes(b"not a safetensors file")
     with pytest.raises(ValueError, match="Could not read the onestep_flow checkpoint"):
         OneStepFlowPolicy.from_pretrained(tmp_path)
+
+
+def test_unknown_observation_feature_is_rejected_at_inference(features):
+    policy = make_policy(features).eval()
+    frame = single_frame(1)
+    frame["observation.images.wrist"] = torch.rand(1, *IMAGE_SHAPE)
+    with pytest.raises(ValueError, match=r"not trained on: \['observation.images.wrist'\]"):
+        policy.select_action(frame)
+
+
+def test_wrong_image_size_or_channels_raise(features):
+    policy = make_policy(features).eval()
+    for shape in ((1, 1, 32, 32), (1, 3, 48, 48)):
+        frame = single_frame(1)
+        frame["observation.images.top"] = torch.rand(*shape)
+        with pytest.raises(ValueError, match="'observation.images.top' has shape"):
+            policy.select_action(frame)
