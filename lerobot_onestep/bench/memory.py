@@ -81,7 +81,9 @@ def measure(size: str, batch_size: int, image: bool, steps: int, device: str) ->
     ema_devices = {str(p.device) for p in policy.ema_model.parameters()}
     student_devices = {str(p.device) for p in policy.model.parameters()}
     adam_bytes = sum(
-        t.numel() * t.element_size() for state in optimizer.state.values() for t in state.values() if torch.is_tensor(t)
+        state[k].numel() * state[k].element_size()
+        for state in optimizer.state.values()
+        for k in ("exp_avg", "exp_avg_sq")
     )
     result = {
         "size": size,
