@@ -21,8 +21,9 @@ class OneStepFlowConfig(PreTrainedConfig):
     """Configuration for `OneStepFlowPolicy`, a DiTX flow policy that acts with one network call.
 
     Defaults are the paper's (appendix, "Detailed hyperparameters", RoboTwin column). They describe a
-    model of about 130M parameters that trains at a few seconds a step on a CPU; for CPU work use the
-    named preset `OneStepFlowConfig.cpu_preset()` or the flags `--policy.n_layers=4 --policy.dim_model=256
+    DiTX of about 180M parameters (plus 11M per ResNet-18) that takes tens of seconds a training step
+    on a CPU at batch 64; for CPU work use the named preset `OneStepFlowConfig.cpu_preset()` or the
+    flags `--policy.n_layers=4 --policy.dim_model=256
     --policy.n_heads=4`.
 
     Inputs are any of `observation.state` (STATE), `observation.environment_state` (ENV) and camera

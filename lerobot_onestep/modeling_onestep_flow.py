@@ -80,6 +80,25 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         self.reset()
 
     @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *args, **kwargs):
+        """LeRobot's loader, with a clear error when a Hub repo lacks config.json or model.safetensors.
+
+        Offline, huggingface_hub reports a missing file only as "cannot find the requested files in the
+        local cache"; this names the repo, the revision and the files. Pickles are never loaded.
+        """
+        from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
+
+        try:
+            return super().from_pretrained(pretrained_name_or_path, *args, **kwargs)
+        except (EntryNotFoundError, LocalEntryNotFoundError) as err:
+            revision = kwargs.get("revision") or "main"
+            raise FileNotFoundError(
+                f"Could not load onestep_flow from '{pretrained_name_or_path}' (revision {revision}): it needs "
+                "config.json and model.safetensors (pickle checkpoints such as pytorch_model.bin are never "
+                f"loaded), and at least one is not in the repo or the local Hub cache. ({err})"
+            ) from err
+
+    @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
         """Load model.safetensors strictly: a key or shape that differs from the config is an error.
 
