@@ -23,8 +23,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     Defaults are the paper's (appendix, "Detailed hyperparameters", RoboTwin column). They describe a
     DiTX of about 180M parameters (plus 11M per ResNet-18) that takes tens of seconds a training step
     on a CPU at batch 64; for CPU work use the named preset `OneStepFlowConfig.cpu_preset()` or the
-    flags `--policy.n_layers=4 --policy.dim_model=256
-    --policy.n_heads=4`.
+    flags `--policy.n_layers=4 --policy.dim_model=256 --policy.n_heads=4`.
 
     Inputs are any of `observation.state` (STATE), `observation.environment_state` (ENV) and camera
     features (VISUAL, all of one shape); the output is `action`. Each input yields one conditioning
