@@ -13,6 +13,7 @@ nav:
   - Configuration: configuration.md
   - Benchmarks: benchmarks.md
   - SO-101: so101.md
+  - Reliability: reliability.md
 
 # configuration.md is generated from OneStepFlowConfig at build time; includes.py fills the
 # include/citation markers.
