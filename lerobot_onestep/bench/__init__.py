@@ -47,7 +47,9 @@ def resolve_sizes(sizes: SizeSpec) -> dict[str, dict]:
     resolved = {}
     for name in sizes:
         if name not in MODEL_SIZES:
-            raise ValueError(f"Unknown model size {name!r}; expected one of {list(MODEL_SIZES)} or a mapping of overrides.")
+            raise ValueError(
+                f"Unknown model size {name!r}; expected one of {list(MODEL_SIZES)} or a mapping of overrides."
+            )
         resolved[name] = dict(MODEL_SIZES[name])
     return resolved
 

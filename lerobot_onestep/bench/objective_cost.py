@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import os
 import sys
 import time
 from collections.abc import Mapping
@@ -27,7 +28,17 @@ import torch
 from lerobot.utils.constants import ACTION
 
 from ..modeling_onestep_flow import OneStepFlowPolicy
-from . import SizeSpec, machine_info, make_config, median, param_count, random_observation, resolve_sizes, vector_features, write_json
+from . import (
+    SizeSpec,
+    machine_info,
+    make_config,
+    median,
+    param_count,
+    random_observation,
+    resolve_sizes,
+    vector_features,
+    write_json,
+)
 
 PLAIN_FLOW = {"use_rcaf": False, "use_dtfc": False, "use_cfm": False}
 TARGET_RATIO = 2.0
@@ -113,6 +124,21 @@ def phase_breakdown(policy: OneStepFlowPolicy, optimizer: torch.optim.Optimizer,
     return ms
 
 
+def step_flops(policy: OneStepFlowPolicy, batch: dict) -> int:
+    """FLOPs (matmuls, convolutions, attention) of one forward + backward, counted by FlopCounterMode.
+
+    Unlike wall time this does not depend on machine load; the optimizer and EMA update (elementwise,
+    the same for both variants) are not counted.
+    """
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        loss, _ = policy.forward(batch)
+        loss.backward()
+    policy.zero_grad(set_to_none=True)
+    return int(counter.get_total_flops())
+
+
 def profile_step(policy: OneStepFlowPolicy, optimizer: torch.optim.Optimizer, batch: dict, row_limit: int = 15) -> str:
     """torch.profiler table (top ops by self CPU time) of one training step."""
     from torch.profiler import ProfilerActivity, profile
@@ -157,7 +183,8 @@ def run_objective_cost(
 
     Returns:
         {"machine", "features", "sizes": {label: {"params", "batch_size", "batch_note", "ms_per_step":
-        {"full", "plain"}, "ms_samples", "ratio_full_over_plain", "target_met", "breakdown_ms"}},
+        {"full", "plain"}, "ms_samples", "ratio_full_over_plain", "target_met", "breakdown_ms", "flops_per_step",
+        "flop_ratio_full_over_plain"}},
         "target": "full/plain <= 2.0", "target_met"}.
     """
     features = vector_features(STATE_DIM, ACTION_DIM, image_shape=IMAGE_SHAPE if image else None)
@@ -195,7 +222,7 @@ def run_objective_cost(
         )
 
         data = synthetic_batch(config, features, batch, seed)
-        batch_note = "requested" if not auto_batch else f"{DEFAULT_BATCH}: one full step took < {PAPER_STEP_BUDGET_S:.0f} s"
+        batch_note = f"{DEFAULT_BATCH}: one full step took < {PAPER_STEP_BUDGET_S:.0f} s" if auto_batch else "requested"
         warm_times = {"full": [], "plain": []}
         for i in range(max(n_warmup, 1 if auto_batch else 0)):
             for variant in ("full", "plain"):
@@ -217,6 +244,7 @@ def run_objective_cost(
         ms = {variant: median(values) for variant, values in samples.items()}
         ratio = ms["full"] / ms["plain"]
         breakdown = {variant: phase_breakdown(policies[variant], optimizers[variant], data) for variant in policies}
+        flops = {variant: step_flops(policies[variant], data) for variant in policies}
         entry = {
             "model": {"n_layers": config.n_layers, "dim_model": config.dim_model, "n_heads": config.n_heads},
             "params": n_params,
@@ -229,6 +257,8 @@ def run_objective_cost(
             "ratio_full_over_plain": ratio,
             "target_met": ratio <= TARGET_RATIO,
             "breakdown_ms": breakdown,
+            "flops_per_step": flops,
+            "flop_ratio_full_over_plain": flops["full"] / flops["plain"],
         }
         if profile:
             entry["profile"] = {v: profile_step(policies[v], optimizers[v], data) for v in policies}
@@ -240,6 +270,7 @@ def run_objective_cost(
         gc.collect()
 
     result["target_met"] = all(entry["target_met"] for entry in result["sizes"].values())
+    result["machine"]["loadavg_1min_at_end"] = round(os.getloadavg()[0], 2)
     write_json(result, json_path)
     if verbose:
         print(format_table(result))
@@ -250,12 +281,15 @@ def format_table(result: Mapping) -> str:
     m = result["machine"]
     lines = [
         f"Training step = {result['step']}; {m['platform']}, torch {m['torch']}, {m['torch_threads']} threads",
-        f"{'size':<7}{'params':>10}{'batch':>7}{'full ms':>11}{'plain ms':>11}{'full/plain':>12}  target <= {TARGET_RATIO}",
+        f"{'size':<7}{'params':>10}{'batch':>7}{'full ms':>11}{'plain ms':>11}{'full/plain':>12}{'FLOP ratio':>12}"
+        f"  target <= {TARGET_RATIO}",
     ]
     for label, e in result["sizes"].items():
         lines.append(
             f"{label:<7}{e['params'] / 1e6:>9.2f}M{e['batch_size']:>7}{e['ms_per_step']['full']:>11.1f}"
-            f"{e['ms_per_step']['plain']:>11.1f}{e['ratio_full_over_plain']:>12.3f}  {'met' if e['target_met'] else 'NOT met'}"
+            f"{e['ms_per_step']['plain']:>11.1f}{e['ratio_full_over_plain']:>12.3f}"
+            f"{e['flop_ratio_full_over_plain']:>12.3f}"
+            f"  {'met' if e['target_met'] else 'NOT met'}"
         )
         if e["batch_note"] != "requested":
             lines.append(f"{'':7}batch {e['batch_note']}")
@@ -272,13 +306,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="CPU size only, 1 warm-up + 6 timed steps.")
     parser.add_argument("--image", action="store_true", help="Add one 84x84 camera to the inputs.")
-    parser.add_argument("--profile", action="store_true", help="Print a torch.profiler table of one step of each variant.")
+    parser.add_argument("--profile", action="store_true", help="Print a torch.profiler table of one step per variant.")
     parser.add_argument("--sizes", nargs="+", default=None, choices=["cpu", "paper"])
     parser.add_argument("--batch-size", type=int, default=None)
     parser.add_argument("--steps", type=int, default=None)
     parser.add_argument("--warmup", type=int, default=None)
     parser.add_argument("--json", default=None, help="Write the result as JSON here.")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice).")
     args = parser.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     sizes = args.sizes or (["cpu"] if args.quick else ["cpu", "paper"])
     steps = args.steps if args.steps is not None else (6 if args.quick else None)
     warmup = args.warmup if args.warmup is not None else (1 if args.quick else None)

@@ -1,0 +1,380 @@
+"""Latency of one action chunk: onestep_flow at 1, 2, 4 and 10 NFE against LeRobot's Diffusion Policy.
+
+Every number is the median wall time of `predict_action_chunk` (eval mode, torch.no_grad, batch 1,
+after warm-up) on one observation window laid out like LeRobot's Meta-World env: `observation.state`
+(4-d agent position) + `observation.environment_state` (39-d), two observation steps, horizon 16,
+4-d actions. Diffusion Policy needs the environment state (or a camera); onestep_flow gets the same
+inputs. Its U-Net widths are chosen so that its parameter count is within 25% of the CPU-size
+onestep_flow's. The variants being compared are timed round-robin (one call of each in turn), so
+background load affects them alike.
+
+The onestep_flow latency includes the observation encoder, which runs once per chunk whatever the
+NFE: NFE 1 costs encoder + 1 DiTX call, NFE 10 encoder + 10 calls.
+
+FLOPs per chunk come from `torch.utils.flop_counter.FlopCounterMode` (matmuls, convolutions and
+attention); `roofline_fraction` is the CPU-size NFE-1 chunk's achieved FLOP/s over the FLOP/s this
+machine reaches on a large float32 matmul.
+
+    python -m lerobot_onestep.bench.latency [--quick] [--json PATH]
+
+Exits with status 1 when a ratio target is missed or an NFE-N chunk does not make exactly N DiTX calls.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Mapping
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+from ..modeling_onestep_flow import OneStepFlowPolicy
+from . import (
+    SizeSpec,
+    machine_info,
+    make_config,
+    median,
+    param_count,
+    random_observation,
+    resolve_sizes,
+    vector_features,
+    write_json,
+)
+
+STATE_DIM, ENV_STATE_DIM, ACTION_DIM = 4, 39, 4
+HORIZON, N_OBS_STEPS, N_ACTION_STEPS = 16, 2, 8
+NFES = (1, 2, 4, 10)
+DIFFUSION_VARIANTS = {"ddpm100": ("DDPM", 100), "ddim10": ("DDIM", 10)}
+PARAM_MATCH_TOLERANCE = 0.25
+TARGETS = {"nfe1_over_nfe10": 0.15, "onestep_over_diffusion100": 0.05}
+MATMUL_SIZE = 2048
+
+# (warm-up rounds, timed rounds) per group of variants.
+REPEATS = {
+    "full": {"cpu": (3, 30), "paper": (2, 10), "matmul": (1, 7)},
+    "quick": {"cpu": (2, 8), "paper": (1, 3), "matmul": (1, 3)},
+}
+
+
+# ========= timing helpers ============
+
+
+def round_robin_ms(fns: Mapping[str, Callable[[], object]], warmup: int, repeats: int) -> dict[str, float]:
+    """Median ms of each callable, calling them in turn `repeats` times after `warmup` untimed rounds."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    samples: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            samples[name].append(1e3 * (time.perf_counter() - start))
+    return {name: median(values) for name, values in samples.items()}
+
+
+def count_flops(fn: Callable[[], object]) -> int:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return int(counter.get_total_flops())
+
+
+def matmul_flops_per_s(n: int = MATMUL_SIZE, warmup: int = 1, repeats: int = 5) -> float:
+    """FLOP/s of an (n x n) @ (n x n) float32 matmul on this machine (2 n^3 FLOPs), median of `repeats`."""
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(n, n, generator=g), torch.randn(n, n, generator=g)
+    ms = round_robin_ms({"matmul": lambda: a @ b}, warmup, repeats)["matmul"]
+    return 2 * n**3 / (ms / 1e3)
+
+
+# ========= policies ============
+
+
+def observation_features() -> dict:
+    return vector_features(STATE_DIM, ACTION_DIM, env_state_dim=ENV_STATE_DIM)
+
+
+def build_onestep(overrides: Mapping, features: Mapping, seed: int = 0) -> OneStepFlowPolicy:
+    config = make_config(
+        overrides, features, horizon=HORIZON, n_obs_steps=N_OBS_STEPS, n_action_steps=N_ACTION_STEPS
+    )
+    torch.manual_seed(seed)
+    return OneStepFlowPolicy(config).eval()
+
+
+def build_diffusion(
+    features: Mapping, down_dims: tuple[int, ...], scheduler: str = "DDPM", steps: int = 100, seed: int = 0
+) -> DiffusionPolicy:
+    config = DiffusionConfig(
+        device="cpu",
+        **features,
+        n_obs_steps=N_OBS_STEPS,
+        horizon=HORIZON,
+        n_action_steps=N_ACTION_STEPS,
+        down_dims=tuple(down_dims),
+        noise_scheduler_type=scheduler,
+        num_train_timesteps=100,
+        num_inference_steps=steps,
+        pretrained_backbone_weights=None,
+    )
+    torch.manual_seed(seed)
+    return DiffusionPolicy(config).eval()
+
+
+def diffusion_down_dims(width: int) -> tuple[int, int, int]:
+    """Diffusion Policy's U-Net widths (w, 2w, 4w), the shape of its default (512, 1024, 2048)."""
+    return (width, 2 * width, 4 * width)
+
+
+def match_diffusion_width(target_params: int, features: Mapping) -> tuple[tuple[int, ...], int]:
+    """U-Net widths whose parameter count is closest to `target_params`, and that count.
+
+    The count grows about quadratically in the base width w (a multiple of 8, GroupNorm's group count),
+    so one probe gives a guess and its neighbours settle it.
+    """
+    counts: dict[int, int] = {}
+
+    def count(width: int) -> int:
+        if width not in counts:
+            counts[width] = param_count(build_diffusion(features, diffusion_down_dims(width)))
+        return counts[width]
+
+    probe = 64
+    guess = max(8, 8 * round(probe * math.sqrt(target_params / count(probe)) / 8))
+    for width in (guess - 8, guess, guess + 8):
+        if width >= 8:
+            count(width)
+    best = min(counts, key=lambda w: abs(counts[w] - target_params))
+    return diffusion_down_dims(best), counts[best]
+
+
+def install_ditx_counter(policy: OneStepFlowPolicy) -> tuple[dict[str, int], Callable[[], None]]:
+    """Count forward calls of the student's and the EMA teacher's DiTX; returns (counts, remove)."""
+    counts = {"student": 0, "ema": 0}
+    handles = []
+    for name, module in (("student", policy.model.ditx), ("ema", policy.ema_model.ditx)):
+
+        def hook(_m, _a, _o, name=name):
+            counts[name] += 1
+
+        handles.append(module.register_forward_hook(hook))
+
+    def remove() -> None:
+        for handle in handles:
+            handle.remove()
+
+    return counts, remove
+
+
+def chunk_at_nfe(policy: OneStepFlowPolicy, observation: dict, nfe: int) -> Callable[[], torch.Tensor]:
+    def run() -> torch.Tensor:
+        policy.config.num_inference_steps = nfe
+        with torch.no_grad():
+            return policy.predict_action_chunk(observation)
+
+    return run
+
+
+def ditx_calls_per_chunk(policy: OneStepFlowPolicy, observation: dict, nfe: int) -> dict[str, int]:
+    counts, remove = install_ditx_counter(policy)
+    try:
+        chunk_at_nfe(policy, observation, nfe)()
+    finally:
+        remove()
+    return dict(counts)
+
+
+# ========= benchmark ============
+
+
+def run_latency(
+    quick: bool = False,
+    json_path: str | None = None,
+    sizes: SizeSpec | None = None,
+    nfes: tuple[int, ...] = NFES,
+    diffusion_down_dims_override: tuple[int, ...] | None = None,
+    repeats: Mapping[str, tuple[int, int]] | None = None,
+    seed: int = 0,
+    verbose: bool = True,
+) -> dict:
+    """Measure chunk latency, FLOPs and DiTX calls; see the module docstring for the JSON schema.
+
+    Args:
+        quick: fewer repeats (`REPEATS["quick"]`) and, unless `sizes` is given, the CPU size only; finishes
+            in under a minute on 2 idle cores. The ratios only involve the CPU size.
+        json_path: where to write the result, or None.
+        sizes: onestep_flow sizes (default ("cpu", "paper"), ("cpu",) in quick mode); the first one gives the
+            ratios, the roofline fraction and the parameter count Diffusion Policy is matched to. Tests pass
+            {"cpu": tiny, "paper": tiny}.
+        nfes: numbers of Euler steps; must contain 1 and 10 for the ratios.
+        diffusion_down_dims_override: fixed U-Net widths instead of matching the parameter count.
+        repeats: {"cpu" | "paper" | "matmul": (warm-up, timed)} overriding the mode's defaults.
+        seed: seed of the weights and of the observation.
+        verbose: print progress and the final table.
+    """
+    log = print if verbose else (lambda *a, **k: None)
+    plan = {**REPEATS["quick" if quick else "full"], **(repeats or {})}
+    features = observation_features()
+    observation = random_observation(features, 1, N_OBS_STEPS, torch.Generator().manual_seed(seed))
+    result: dict = {
+        "machine": machine_info(),
+        "mode": "quick" if quick else "full",
+        "observation": {
+            "state_dim": STATE_DIM,
+            "environment_state_dim": ENV_STATE_DIM,
+            "action_dim": ACTION_DIM,
+            "n_obs_steps": N_OBS_STEPS,
+            "horizon": HORIZON,
+            "batch_size": 1,
+        },
+        "onestep_flow": {},
+    }
+    size_specs = resolve_sizes(sizes if sizes is not None else (("cpu",) if quick else ("cpu", "paper")))
+    ratio_label = next(iter(size_specs))
+    ditx_ok = True
+    timings: dict[str, dict[str, float]] = {}
+
+    # 1. onestep_flow at each size; the ratio size is timed together with Diffusion Policy (step 2).
+    policies: dict[str, OneStepFlowPolicy] = {}
+    for label, overrides in size_specs.items():
+        policy = build_onestep(overrides, features, seed)
+        entry = {
+            "model": {k: getattr(policy.config, k) for k in ("n_layers", "dim_model", "n_heads")},
+            "params": param_count(policy.model),
+            "acting_model": "ema_model" if policy.config.use_ema_for_inference else "model",
+            "ditx_calls": {},
+            "flops_per_chunk": {},
+        }
+        for nfe in nfes:
+            calls = ditx_calls_per_chunk(policy, observation, nfe)
+            acting, idle = ("ema", "student") if policy.config.use_ema_for_inference else ("student", "ema")
+            entry["ditx_calls"][str(nfe)] = calls
+            if calls[acting] != nfe or calls[idle] != 0:
+                ditx_ok = False
+                log(f"[{label}] NFE {nfe} made {calls} DiTX calls; expected {nfe} on the {acting} model only")
+            entry["flops_per_chunk"][str(nfe)] = count_flops(chunk_at_nfe(policy, observation, nfe))
+        result["onestep_flow"][label] = entry
+        log(f"[{label}] {entry['params'] / 1e6:.2f}M params; DiTX calls per chunk {entry['ditx_calls']}")
+        if label == ratio_label:
+            policies[label] = policy
+        else:
+            warm, timed = plan["paper"]
+            timings[label] = round_robin_ms({str(n): chunk_at_nfe(policy, observation, n) for n in nfes}, warm, timed)
+            del policy
+            gc.collect()
+
+    # 2. Diffusion Policy at a matched parameter count, timed round-robin with the ratio size.
+    target = result["onestep_flow"][ratio_label]["params"]
+    if diffusion_down_dims_override is None:
+        down_dims, diffusion_params = match_diffusion_width(target, features)
+    else:
+        down_dims = tuple(diffusion_down_dims_override)
+        diffusion_params = param_count(build_diffusion(features, down_dims))
+    diffusion = {
+        name: build_diffusion(features, down_dims, kind, steps, seed)
+        for name, (kind, steps) in DIFFUSION_VARIANTS.items()
+    }
+
+    def diffusion_chunk(policy: DiffusionPolicy) -> Callable[[], torch.Tensor]:
+        def run() -> torch.Tensor:
+            # The queues stay empty (select_action is never called), so the window given is used.
+            with torch.no_grad():
+                return policy.predict_action_chunk(observation)
+
+        return run
+
+    fns = {f"{ratio_label}/{n}": chunk_at_nfe(policies[ratio_label], observation, n) for n in nfes}
+    fns.update({name: diffusion_chunk(p) for name, p in diffusion.items()})
+    warm, timed = plan["cpu"]
+    measured = round_robin_ms(fns, warm, timed)
+    timings[ratio_label] = {str(n): measured[f"{ratio_label}/{n}"] for n in nfes}
+    result["diffusion"] = {
+        **{name: measured[name] for name in DIFFUSION_VARIANTS},
+        "params": diffusion_params,
+        "down_dims": list(down_dims),
+        "params_over_onestep": diffusion_params / target,
+        "params_within_25pct": abs(diffusion_params / target - 1) <= PARAM_MATCH_TOLERANCE,
+    }
+    # Same U-Net, 10x the calls: the FLOP counter's dispatch overhead over 100 calls is not worth paying.
+    ddim_flops = count_flops(diffusion_chunk(diffusion["ddim10"]))
+    result["diffusion"]["flops_per_chunk"] = {"ddim10": ddim_flops, "ddpm100": 10 * ddim_flops}
+    for label in size_specs:
+        result["onestep_flow"][label] = {**timings[label], **result["onestep_flow"][label]}
+
+    # 3. Machine roofline and ratios (all against the ratio size at NFE 1).
+    warm, timed = plan["matmul"]
+    result["matmul_flops_per_s"] = matmul_flops_per_s(warmup=warm, repeats=timed)
+    ref = result["onestep_flow"][ratio_label]
+    nfe1_s = ref["1"] / 1e3
+    result["roofline_fraction"] = (ref["flops_per_chunk"]["1"] / nfe1_s) / result["matmul_flops_per_s"]
+    result["ratios"] = {
+        "nfe1_over_nfe10": ref["1"] / ref["10"],
+        "onestep_over_diffusion100": ref["1"] / result["diffusion"]["ddpm100"],
+        "onestep_over_diffusion10": ref["1"] / result["diffusion"]["ddim10"],
+    }
+    result["targets"] = {f"{name}<={bound}": result["ratios"][name] <= bound for name, bound in TARGETS.items()}
+    result["ditx_calls_ok"] = ditx_ok
+    result["machine"]["loadavg_1min_at_end"] = round(os.getloadavg()[0], 2)
+    write_json(result, json_path)
+    if verbose:
+        print(format_table(result, nfes))
+    return result
+
+
+def format_table(result: Mapping, nfes: tuple[int, ...] = NFES) -> str:
+    m = result["machine"]
+    lines = [
+        f"ms per action chunk (median, batch 1, {result['mode']} mode); {m['platform']}, torch {m['torch']}, "
+        f"{m['torch_threads']} threads",
+        f"{'policy':<24}{'params':>10}" + "".join(f"{'NFE ' + str(n):>10}" for n in nfes),
+    ]
+    for label, e in result["onestep_flow"].items():
+        ms = "".join(f"{e[str(n)]:>10.2f}" for n in nfes)
+        gflop = "".join(f"{e['flops_per_chunk'][str(n)] / 1e9:>10.3f}" for n in nfes)
+        lines.append(f"{'onestep_flow/' + label:<24}{e['params'] / 1e6:>9.2f}M{ms}")
+        lines.append(f"{'  GFLOP per chunk':<34}{gflop}")
+    d = result["diffusion"]
+    lines.append(
+        f"{'diffusion ' + str(tuple(d['down_dims'])):<24}{d['params'] / 1e6:>9.2f}M  DDPM-100 {d['ddpm100']:.2f} ms, "
+        f"DDIM-10 {d['ddim10']:.2f} ms (params {d['params_over_onestep']:.2f}x onestep)"
+    )
+    lines.append(
+        f"matmul {MATMUL_SIZE}^3: {result['matmul_flops_per_s'] / 1e9:.1f} GFLOP/s; roofline fraction at NFE 1: "
+        f"{result['roofline_fraction']:.4f}"
+    )
+    for name, value in result["ratios"].items():
+        bound = TARGETS.get(name)
+        verdict = "" if bound is None else f"  (target <= {bound}: {'met' if value <= bound else 'MISSED'})"
+        lines.append(f"{name}: {value:.4f}{verdict}")
+    lines.append(f"NFE N makes exactly N DiTX calls: {result['ditx_calls_ok']}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="CPU size only, few repeats; under a minute.")
+    parser.add_argument("--json", default=None, help="Write the result as JSON here.")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice).")
+    args = parser.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    result = run_latency(quick=args.quick, json_path=args.json)
+    failed = [name for name, ok in result["targets"].items() if not ok]
+    if not result["ditx_calls_ok"]:
+        failed.append("NFE N != N DiTX calls")
+    if failed:
+        print(f"FAILED: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""The benchmark scripts run end to end on a tiny model and report what they promise."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from lerobot_onestep.bench import all_finite, param_count, random_observation, resolve_sizes
+from lerobot_onestep.bench.diagnostics import expert_chunks, run_diagnostics
+from lerobot_onestep.bench.latency import (
+    build_diffusion,
+    build_onestep,
+    diffusion_down_dims,
+    ditx_calls_per_chunk,
+    match_diffusion_width,
+    observation_features,
+    run_latency,
+)
+from lerobot_onestep.bench.objective_cost import run_objective_cost
+
+from conftest import TINY_MODEL
+
+TINY_DIFFUSION = (8, 16, 32)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models at batch 1 run fastest on one thread, and a second thread thrashes when other
+    processes share the two cores."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_resolve_sizes_names_and_overrides():
+    assert resolve_sizes(("cpu",)) == {"cpu": {"n_layers": 4, "n_heads": 4, "dim_model": 256}}
+    assert resolve_sizes({"tiny": TINY_MODEL}) == {"tiny": TINY_MODEL}
+    try:
+        resolve_sizes(("huge",))
+    except ValueError as err:
+        assert "huge" in str(err)
+    else:
+        raise AssertionError("an unknown size name must raise")
+
+
+def test_objective_cost_tiny_gives_positive_times_and_their_ratio(tmp_path):
+    path = tmp_path / "objective_cost.json"
+    result = run_objective_cost(
+        sizes={"tiny": TINY_MODEL}, batch_size=8, steps=2, warmup=1, json_path=path, verbose=False
+    )
+    entry = result["sizes"]["tiny"]
+    for variant in ("full", "plain"):
+        assert math.isfinite(entry["ms_per_step"][variant]) and entry["ms_per_step"][variant] > 0
+        assert len(entry["ms_samples"][variant]) == 2
+    assert entry["ratio_full_over_plain"] == entry["ms_per_step"]["full"] / entry["ms_per_step"]["plain"]
+    assert entry["params"] > 0 and entry["batch_size"] == 8
+    # The full objective: one batched student call + RCAF's 1 + recursive_steps (2) teacher calls.
+    assert entry["breakdown_ms"]["full"]["student_ditx_calls"] == 1
+    assert entry["breakdown_ms"]["full"]["teacher_ditx_calls"] == 3
+    assert entry["breakdown_ms"]["plain"]["teacher_ditx_calls"] == 0
+    assert {"platform", "torch", "torch_threads"} <= set(result["machine"])
+    assert json.loads(path.read_text())["sizes"]["tiny"]["params"] == entry["params"]
+
+
+def test_objective_cost_with_camera_runs():
+    result = run_objective_cost(sizes={"tiny": TINY_MODEL}, batch_size=4, steps=1, warmup=0, image=True, verbose=False)
+    assert result["features"]["camera"] == "84x84"
+    assert result["sizes"]["tiny"]["ms_per_step"]["full"] > 0
+
+
+def test_nfe_n_makes_exactly_n_ditx_calls_on_the_ema_model():
+    features = observation_features()
+    policy = build_onestep(TINY_MODEL, features)
+    observation = random_observation(features, 1, policy.config.n_obs_steps, torch.Generator().manual_seed(0))
+    for nfe in (1, 2, 3, 10):
+        assert ditx_calls_per_chunk(policy, observation, nfe) == {"student": 0, "ema": nfe}
+
+
+def test_diffusion_width_matching_finds_an_exact_count():
+    features = observation_features()
+    target = param_count(build_diffusion(features, diffusion_down_dims(16)))
+    down_dims, count = match_diffusion_width(target, features)
+    assert down_dims == (16, 32, 64) and count == target
+
+
+def test_latency_json_schema_and_call_counts(tmp_path):
+    path = tmp_path / "latency.json"
+    run_latency(
+        quick=True,
+        json_path=str(path),
+        sizes={"cpu": TINY_MODEL, "paper": TINY_MODEL},
+        diffusion_down_dims_override=TINY_DIFFUSION,
+        repeats={"cpu": (1, 2), "paper": (0, 1), "matmul": (0, 1)},
+        verbose=False,
+    )
+    result = json.loads(path.read_text())
+    assert set(result) >= {
+        "machine", "onestep_flow", "diffusion", "matmul_flops_per_s", "roofline_fraction", "ratios", "targets"
+    }
+    for size in ("cpu", "paper"):
+        entry = result["onestep_flow"][size]
+        for nfe in ("1", "2", "4", "10"):
+            assert entry[nfe] > 0
+            assert entry["flops_per_chunk"][nfe] > 0
+            assert entry["ditx_calls"][nfe] == {"student": 0, "ema": int(nfe)}
+        assert entry["params"] > 0
+        # FLOPs grow with the number of DiTX calls; the encoder runs once per chunk.
+        assert entry["flops_per_chunk"]["10"] > entry["flops_per_chunk"]["1"]
+    assert {"ddpm100", "ddim10", "params"} <= set(result["diffusion"])
+    assert set(result["ratios"]) == {"nfe1_over_nfe10", "onestep_over_diffusion100", "onestep_over_diffusion10"}
+    assert set(result["targets"]) == {"nfe1_over_nfe10<=0.15", "onestep_over_diffusion100<=0.05"}
+    assert all(isinstance(v, bool) for v in result["targets"].values())
+    assert result["ditx_calls_ok"] is True
+    assert result["matmul_flops_per_s"] > 0 and 0 < result["roofline_fraction"]
+    assert all_finite(result)
+
+
+def test_synthetic_task_has_two_modes_with_a_shared_start_and_goal():
+    state = torch.tensor([[-0.5, -0.5, 0.5, 0.3]])
+    plus, minus = expert_chunks(state, torch.tensor([1.0])), expert_chunks(state, torch.tensor([-1.0]))
+    assert plus.shape == (1, 16, 2)
+    torch.testing.assert_close(plus[:, [0, -1]], minus[:, [0, -1]])
+    assert (plus[:, 8] - minus[:, 8]).norm() > 0.5
+
+
+def test_diagnostics_writes_a_png_and_a_summary(tmp_path):
+    png, path = tmp_path / "diag.png", tmp_path / "diag.json"
+    result = run_diagnostics(steps=5, out=str(png), json_path=str(path), batch_size=8, model=TINY_MODEL, verbose=False)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = json.loads(path.read_text())["summary"]
+    for key in ("loss_total", "loss_flow", "loss_rcaf", "loss_dtfc", "spec_rel_err_low", "spec_rel_err_high",
+                "rcaf_xi_max", "cfm_hinge_active_frac", "cfm_l_neg_mean"):
+        assert math.isfinite(summary[key]["first10"]) and math.isfinite(summary[key]["last10"])
+    assert result["checks"]["all_finite"]
