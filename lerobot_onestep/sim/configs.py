@@ -63,6 +63,10 @@ class OneStepMetaworldEnvConfig(EnvConfig):
             "corner2,gripperPOV").
         render_size: Height and width of the frames `render()` returns, which lerobot-eval writes to
             its videos.
+
+    lerobot-eval (0.6.1) renders videos of the first 10 episodes whatever the obs_type; the only switch
+    that stops it is `--eval.recording=true`, which records the rollouts as a LeRobotDataset instead.
+    Its default `--eval.use_async_envs=true` works: workers rebuild the env from GYM_ID.
     """
 
     task: str = "push-v3"
@@ -81,7 +85,9 @@ class OneStepMetaworldEnvConfig(EnvConfig):
 
     def __post_init__(self):
         if self.obs_type not in OBS_TYPES:
-            raise ValueError(f"OneStepMetaworldEnvConfig.obs_type={self.obs_type!r} is invalid: expected one of {OBS_TYPES}.")
+            raise ValueError(
+                f"OneStepMetaworldEnvConfig.obs_type={self.obs_type!r} is invalid: expected one of {OBS_TYPES}."
+            )
         if not isinstance(self.task, str) or not self.task.endswith("-v3"):
             raise ValueError(
                 f"OneStepMetaworldEnvConfig.task={self.task!r} is invalid: expected a Meta-World v3 task name "

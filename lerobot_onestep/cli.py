@@ -1,0 +1,158 @@
+"""`lerobot-onestep`: the simulated demo and benchmarks of the onestep_flow policy.
+
+    lerobot-onestep demo [--out outputs/demo] [--steps N] [--episodes-train N] [--episodes-eval N] [--fast]
+    lerobot-onestep bench success --tasks push-v3 ... --methods onestep_flow,fm10,fm1 --steps N --episodes N --out DIR
+    lerobot-onestep bench latency [--quick] --json PATH
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+
+# Defaults of `demo`: (full run, --fast). The full run fits in 15 minutes on 2 CPU cores.
+DEMO_DEFAULTS = {
+    "steps": (1000, 200),
+    "episodes_train": (30, 10),
+    "episodes_eval": (50, 10),
+}
+
+
+def _add_demo_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "demo",
+        help="reach-v3 demos -> lerobot-train onestep_flow (CPU size) -> evaluate at 1 and 10 NFE",
+        description=(
+            "Generate scripted-expert reach-v3 demonstrations, train onestep_flow at CPU size with lerobot-train, "
+            "evaluate the checkpoint at 1 and 10 NFE on held-out seeds, and write results.json, results.md and "
+            "success.png under --out."
+        ),
+    )
+    p.add_argument("--out", default="outputs/demo", help="output directory (default: outputs/demo)")
+    def with_defaults(what: str, key: str) -> str:
+        full, fast = DEMO_DEFAULTS[key]
+        return f"{what} (default {full}; --fast {fast})"
+
+    p.add_argument("--steps", type=int, help=with_defaults("training steps", "steps"))
+    p.add_argument("--episodes-train", type=int, help=with_defaults("demonstration episodes", "episodes_train"))
+    p.add_argument("--episodes-eval", type=int, help=with_defaults("evaluation episodes per NFE", "episodes_eval"))
+    p.add_argument("--fast", action="store_true", help="a few-minute smoke run with smaller defaults")
+    p.add_argument("--batch-size", type=int, default=64, help="training batch size (default 64)")
+    p.add_argument("--episode-length", type=int, default=200, help="evaluation steps before failure (default 200)")
+    p.add_argument("--nfe", default="1,10", help="comma-separated NFE to evaluate at (default 1,10)")
+    p.add_argument(
+        "--policy-arg",
+        action="append",
+        default=[],
+        metavar="FLAG",
+        help="extra lerobot-train flag, repeatable, e.g. --policy-arg=--policy.n_layers=2",
+    )
+
+
+def _add_bench_parser(subparsers) -> None:
+    from .sim.methods import METHOD_HELP
+
+    bench = subparsers.add_parser("bench", help="benchmarks: success (Meta-World) or latency")
+    kinds = bench.add_subparsers(dest="bench", required=True)
+
+    s = kinds.add_parser(
+        "success",
+        help="train each method on the same demos and steps, evaluate on the same seeds",
+        description=f"Methods: {METHOD_HELP}.",
+    )
+    s.add_argument("--tasks", nargs="+", default=["push-v3"], help="Meta-World v3 tasks (default push-v3)")
+    s.add_argument(
+        "--methods", default="onestep_flow,fm10,fm1", help="comma-separated methods (default onestep_flow,fm10,fm1)"
+    )
+    s.add_argument("--steps", type=int, default=1000, help="training steps per method (default 1000)")
+    s.add_argument("--episodes", type=int, default=50, help="evaluation episodes per method (default 50)")
+    s.add_argument("--demos", type=int, default=30, help="demonstration episodes per task (default 30)")
+    s.add_argument("--batch-size", type=int, default=64, help="training batch size (default 64)")
+    s.add_argument("--episode-length", type=int, default=500, help="evaluation steps before failure (default 500)")
+    s.add_argument("--out", default="outputs/bench_success", help="output directory (default outputs/bench_success)")
+
+    lat = kinds.add_parser("latency", help="per-chunk inference latency of onestep_flow and baselines")
+    lat.add_argument("--quick", action="store_true", help="fewer repetitions and sizes")
+    lat.add_argument("--json", required=True, help="where to write the results JSON")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="lerobot-onestep", description="Simulated demo and benchmarks of onestep_flow."
+    )
+    subparsers = parser.add_subparsers(dest="command", required=True)
+    _add_demo_parser(subparsers)
+    _add_bench_parser(subparsers)
+    return parser
+
+
+def _positive(parser: argparse.ArgumentParser, name: str, value: int) -> int:
+    if value < 1:
+        parser.error(f"{name} must be >= 1; got {value}")
+    return value
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+    if args.command == "demo":
+        from .sim.benchmark import run_demo
+
+        preset = 1 if args.fast else 0
+        values = {
+            key: DEMO_DEFAULTS[key][preset] if getattr(args, key) is None else getattr(args, key)
+            for key in DEMO_DEFAULTS
+        }
+        for key, value in values.items():
+            _positive(parser, "--" + key.replace("_", "-"), value)
+        try:
+            nfe = [int(n) for n in args.nfe.split(",") if n.strip()]
+        except ValueError:
+            parser.error(f"--nfe must be comma-separated integers; got {args.nfe!r}")
+        run_demo(
+            args.out,
+            steps=values["steps"],
+            episodes_train=values["episodes_train"],
+            episodes_eval=values["episodes_eval"],
+            batch_size=_positive(parser, "--batch-size", args.batch_size),
+            episode_length=args.episode_length,
+            nfe=nfe,
+            policy_args=args.policy_arg,
+        )
+        return 0
+
+    if args.bench == "success":
+        from .sim.benchmark import run_success_benchmark
+        from .sim.methods import resolve_method
+
+        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+        try:
+            for method in methods:
+                resolve_method(method)
+        except ValueError as err:
+            parser.error(str(err))
+        run_success_benchmark(
+            args.tasks,
+            methods,
+            args.out,
+            steps=_positive(parser, "--steps", args.steps),
+            episodes=_positive(parser, "--episodes", args.episodes),
+            demos=_positive(parser, "--demos", args.demos),
+            batch_size=_positive(parser, "--batch-size", args.batch_size),
+            episode_length=args.episode_length,
+        )
+        return 0
+
+    # bench latency: written and maintained in lerobot_onestep.bench.latency.
+    from .bench.latency import run_latency
+
+    run_latency(quick=args.quick, json_path=args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,37 @@
+"""Simulated benchmark: Meta-World v3 envs for LeRobot, scripted demonstrations, evaluation, benchmarks.
+
+Importing this package registers the env type `onestep_metaworld` with LeRobot (and its gymnasium id) at
+the cost of a dataclass definition; Meta-World, MuJoCo and the training/evaluation code are imported only
+when one of the names below is first used.
+"""
+
+from .configs import OneStepMetaworldEnvConfig
+
+__all__ = [
+    "OneStepMetaworldEnvConfig",
+    "MetaWorldEnv",
+    "ScriptedExpert",
+    "generate_metaworld_demos",
+    "read_demo_info",
+    "evaluate_policy",
+    "evaluate_loaded_policy",
+    "wilson_interval",
+]
+
+_LAZY = {
+    "MetaWorldEnv": "metaworld_env",
+    "ScriptedExpert": "metaworld_env",
+    "generate_metaworld_demos": "demos",
+    "read_demo_info": "demos",
+    "evaluate_policy": "evaluate",
+    "evaluate_loaded_policy": "evaluate",
+    "wilson_interval": "evaluate",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module 'lerobot_onestep.sim' has no attribute {name!r}")

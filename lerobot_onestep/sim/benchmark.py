@@ -1,0 +1,169 @@
+"""The pipelines behind `lerobot-onestep`: the reach-v3 demo and the success-rate comparison of methods.
+
+Both run the same three stages: scripted-expert demonstrations (`generate_metaworld_demos`), training
+with the real `lerobot-train` CLI (`train_policy`), and closed-loop evaluation on seeds disjoint from the
+demonstrations (`evaluate_policy`).
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .demos import generate_metaworld_demos, read_demo_info
+from .evaluate import DEFAULT_EVAL_SEED_START, evaluate_policy
+from .methods import resolve_method, short_run_flags
+from .report import markdown_table, write_report
+from .train import train_policy
+
+
+def prepare_demos(task: str, root: Path, n_episodes: int) -> Path:
+    """State demonstrations of `task` at `root`, reusing the ones already there if they match."""
+    try:
+        info = read_demo_info(root)
+        if info["task"] == task and len(info["seeds"]) == n_episodes and info["obs_type"] == "state":
+            print(f"Reusing {n_episodes} {task} demonstrations in {root}")
+            return root
+    except (FileNotFoundError, KeyError, ValueError):
+        pass
+    return generate_metaworld_demos(task, n_episodes, root, overwrite=True)
+
+
+def _fresh_dir(path: Path) -> Path:
+    """`path` with any previous run there (and its log) removed, as lerobot-train needs."""
+    if path.exists():
+        shutil.rmtree(path)
+    path.with_name(path.name + ".log").unlink(missing_ok=True)
+    return path
+
+
+def run_demo(
+    out: str | Path,
+    *,
+    steps: int,
+    episodes_train: int,
+    episodes_eval: int,
+    batch_size: int = 64,
+    episode_length: int = 200,
+    nfe: Sequence[int] = (1, 10),
+    task: str = "reach-v3",
+    policy_args: Sequence[str] = (),
+    seed_start: int = DEFAULT_EVAL_SEED_START,
+    eval_threads: int = 1,
+) -> dict[str, Any]:
+    """Demonstrations -> lerobot-train onestep_flow at CPU size -> evaluation at each NFE -> report.
+
+    Writes `out`/data/<task> (the LeRobotDataset), `out`/train/onestep_flow (the lerobot-train run and
+    its .log), and `out`/results.json, results.md, success.png. Returns the results dict. Evaluation
+    runs on `eval_threads` torch threads: a batch-1 chunk gains nothing from more, and two threads on
+    two busy cores slow it down many times.
+    """
+    out = Path(out)
+    torch.set_num_threads(eval_threads)
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    data_root = prepare_demos(task, out / "data" / task, episodes_train)
+    timings["demos_s"] = time.perf_counter() - start
+
+    method = resolve_method("onestep_flow")
+    flags = (*method.train_flags, *short_run_flags(method, steps), *policy_args)
+    print(f"Training onestep_flow with lerobot-train for {steps} steps (batch {batch_size}) ...", flush=True)
+    t = time.perf_counter()
+    run_dir = _fresh_dir(out / "train" / "onestep_flow")
+    checkpoint = train_policy(data_root, run_dir, flags, steps=steps, batch_size=batch_size)
+    timings["train_s"] = time.perf_counter() - t
+
+    rows = []
+    for n in nfe:
+        last_seed = seed_start + episodes_eval - 1
+        print(f"Evaluating at {n} NFE on {episodes_eval} episodes (seeds {seed_start}..{last_seed}) ...", flush=True)
+        t = time.perf_counter()
+        result = evaluate_policy(
+            checkpoint, task, episodes_eval, seed_start, num_inference_steps=n, episode_length=episode_length
+        )
+        timings[f"eval_{n}nfe_s"] = time.perf_counter() - t
+        rows.append({"method": f"onestep_flow@{n}", **result})
+    timings["total_s"] = time.perf_counter() - start
+
+    print("\n" + markdown_table(rows) + "\n")
+    meta = {
+        "task": task,
+        "steps": steps,
+        "batch_size": batch_size,
+        "episodes_train": episodes_train,
+        "demo_seeds": read_demo_info(data_root)["seeds"],
+        "episode_length": episode_length,
+        "train_flags": list(flags),
+        "checkpoint": str(checkpoint),
+        "timings": timings,
+    }
+    paths = write_report(rows, out, meta, title=f"onestep_flow on {task} ({steps} steps, {episodes_train} demos)")
+    print(f"Wrote {paths['json']}, {paths['markdown']} and {paths['plot']} ({timings['total_s'] / 60:.1f} min in all).")
+    return {**meta, "results": rows}
+
+
+def run_success_benchmark(
+    tasks: Sequence[str],
+    methods: Sequence[str],
+    out: str | Path,
+    *,
+    steps: int,
+    episodes: int,
+    demos: int,
+    batch_size: int = 64,
+    episode_length: int = 500,
+    seed_start: int = DEFAULT_EVAL_SEED_START,
+    eval_threads: int = 1,
+) -> list[dict[str, Any]]:
+    """Train every method on the same demonstrations and steps, evaluate each on the same seeds.
+
+    Per task: `out`/data/<task>, then one lerobot-train run per distinct `Method.run` under
+    `out`/train/<task>/<run>. The report (results.json, results.md, success.png in `out`) is rewritten
+    after every evaluation so that an interrupted benchmark keeps what it measured. Evaluation runs on
+    `eval_threads` torch threads, as in `run_demo`.
+    """
+    out = Path(out)
+    torch.set_num_threads(eval_threads)
+    resolved = [resolve_method(m) for m in methods]
+    rows: list[dict[str, Any]] = []
+    meta = {
+        "tasks": list(tasks),
+        "methods": [m.name for m in resolved],
+        "steps": steps,
+        "batch_size": batch_size,
+        "demos": demos,
+        "episodes": episodes,
+        "episode_length": episode_length,
+        "seed_start": seed_start,
+        "train_s": {},
+    }
+    for task in tasks:
+        data_root = prepare_demos(task, out / "data" / task, demos)
+        for run in dict.fromkeys(m.run for m in resolved):
+            run_methods = [m for m in resolved if m.run == run]
+            flags = (*run_methods[0].train_flags, *short_run_flags(run_methods[0], steps))
+            names = ", ".join(m.name for m in run_methods)
+            print(f"[{task}] training {run} ({names}) for {steps} steps ...", flush=True)
+            t = time.perf_counter()
+            run_dir = _fresh_dir(out / "train" / task / run)
+            checkpoint = train_policy(data_root, run_dir, flags, steps=steps, batch_size=batch_size)
+            meta["train_s"][f"{task}/{run}"] = time.perf_counter() - t
+            for method in run_methods:
+                result = evaluate_policy(
+                    checkpoint,
+                    task,
+                    episodes,
+                    seed_start,
+                    num_inference_steps=method.num_inference_steps,
+                    episode_length=episode_length,
+                )
+                rows.append({"method": method.name, "train_flags": list(flags), **result})
+                write_report(rows, out, meta, title=f"Meta-World success ({steps} steps, {demos} demos)")
+                print(markdown_table(rows[-1:]).splitlines()[-1], flush=True)
+    print("\n" + markdown_table(rows) + "\n")
+    return rows

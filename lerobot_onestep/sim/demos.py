@@ -1,0 +1,201 @@
+"""Demonstrations from Meta-World's scripted experts, written as a local LeRobotDataset."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from datasets.utils.tqdm import are_progress_bars_disabled, disable_progress_bars, enable_progress_bars
+from tqdm import tqdm
+
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+
+from .configs import ACTION_DIM, AGENT_POS_DIM, ENV_STATE_DIM, METAWORLD_MAX_PATH_LENGTH, parse_cameras
+from .metaworld_env import CONTROL_FPS, MetaWorldEnv, ScriptedExpert
+
+# Written next to LeRobot's own metadata; LeRobotDataset leaves other files in meta/ alone.
+DEMO_INFO_FILE = "meta/onestep_demos.json"
+
+STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper"]
+ENV_STATE_NAMES = [
+    *(f"obj1_{c}" for c in ("x", "y", "z", "qw", "qx", "qy", "qz")),
+    *(f"obj2_{c}" for c in ("x", "y", "z", "qw", "qx", "qy", "qz")),
+    "goal_x",
+    "goal_y",
+    "goal_z",
+]
+ACTION_NAMES = ["dx", "dy", "dz", "grip"]
+
+
+def dataset_features(obs_type: str, image_size: int, cameras: list[str]) -> dict[str, dict]:
+    """LeRobotDataset feature spec for `MetaWorldEnv` observations under their LeRobot names."""
+    features = {
+        OBS_STATE: {"dtype": "float32", "shape": (AGENT_POS_DIM,), "names": STATE_NAMES},
+        OBS_ENV_STATE: {"dtype": "float32", "shape": (ENV_STATE_DIM,), "names": ENV_STATE_NAMES},
+        ACTION: {"dtype": "float32", "shape": (ACTION_DIM,), "names": ACTION_NAMES},
+    }
+    if obs_type == "pixels_state":
+        for camera in cameras:
+            features[f"{OBS_IMAGES}.{camera}"] = {
+                "dtype": "image",
+                "shape": (image_size, image_size, 3),
+                "names": ["height", "width", "channels"],
+            }
+    return features
+
+
+def generate_metaworld_demos(
+    task: str,
+    n_episodes: int,
+    root: str | Path,
+    *,
+    seed_start: int = 0,
+    obs_type: str = "state",
+    image_size: int = 96,
+    camera_name: str = "corner2",
+    max_steps: int = METAWORLD_MAX_PATH_LENGTH,
+    steps_after_success: int = 5,
+    max_attempts: int | None = None,
+    repo_id: str | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Record `n_episodes` successful scripted-expert episodes of a Meta-World task into a LeRobotDataset.
+
+    Seeds seed_start, seed_start + 1, ... are tried in order; an episode is kept only if the expert
+    succeeds (Meta-World's `info["success"]`) within `max_steps`, and it is cut `steps_after_success`
+    steps after the first success. Failed seeds are skipped until `n_episodes` episodes succeeded. Each
+    frame holds the observation at step t and the expert's action at t, clipped to [-1, 1]. The seeds
+    kept (one per episode, in episode order) and the seeds that failed go to `meta/onestep_demos.json`
+    (see `read_demo_info`), so evaluation can refuse to reuse them.
+
+    Args:
+        task: Meta-World v3 task name, e.g. "reach-v3".
+        n_episodes: Number of successful episodes to record.
+        root: Directory of the new dataset; must not exist unless `overwrite`.
+        seed_start: First seed tried.
+        obs_type: "state" or "pixels_state" (adds camera images, stored as PNG frames).
+        image_size: Side of the camera images.
+        camera_name: Comma-separated Meta-World camera names.
+        max_steps: Steps allowed for the expert to succeed.
+        steps_after_success: Frames recorded after the first success.
+        max_attempts: Seeds tried before giving up; default 3 * n_episodes + 10.
+        repo_id: Dataset repo id stored in its metadata; default "local/metaworld_<task>".
+        overwrite: Delete an existing `root` first.
+        progress: Show a tqdm progress bar.
+
+    Returns:
+        The dataset root.
+    """
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes={n_episodes} is invalid: expected an integer >= 1.")
+    root = Path(root)
+    if root.exists() and any(root.iterdir()):
+        if not overwrite:
+            raise FileExistsError(f"Dataset root {root} exists and is not empty; pass overwrite=True to replace it.")
+        shutil.rmtree(root)
+    elif root.exists():
+        root.rmdir()  # LeRobotDataset.create insists on creating the directory itself
+    max_attempts = 3 * n_episodes + 10 if max_attempts is None else max_attempts
+
+    env = MetaWorldEnv(
+        task, obs_type=obs_type, episode_length=max_steps, image_size=image_size, camera_name=camera_name
+    )
+    expert = ScriptedExpert(task)
+    cameras = parse_cameras(camera_name)
+    dataset = LeRobotDataset.create(
+        repo_id=repo_id or f"local/metaworld_{task}",
+        fps=CONTROL_FPS,
+        features=dataset_features(obs_type, image_size, cameras),
+        root=root,
+        robot_type="sawyer",
+        use_videos=False,
+        image_writer_threads=2 if obs_type == "pixels_state" else 0,
+    )
+
+    kept_seeds: list[int] = []
+    failed_seeds: list[int] = []
+    lengths: list[int] = []
+    bar = tqdm(total=n_episodes, desc=f"{task} expert demos", unit="ep", disable=not progress)
+    # `save_episode` shows a progress bar of its own per episode; one bar over episodes is enough.
+    restore_bars = not are_progress_bars_disabled()
+    disable_progress_bars()
+    seed = seed_start
+    try:
+        while len(kept_seeds) < n_episodes:
+            if seed - seed_start >= max_attempts:
+                raise RuntimeError(
+                    f"The {task} expert succeeded on only {len(kept_seeds)} of {max_attempts} seeds "
+                    f"({seed_start}..{seed - 1}); asked for {n_episodes} episodes. Raise max_attempts or max_steps."
+                )
+            frames, success = _expert_episode(env, expert, seed, max_steps, steps_after_success)
+            if success:
+                for frame in frames:
+                    dataset.add_frame(frame)
+                dataset.save_episode()
+                kept_seeds.append(seed)
+                lengths.append(len(frames))
+                bar.update(1)
+            else:
+                failed_seeds.append(seed)
+            bar.set_postfix(seed=seed, failed=len(failed_seeds))
+            seed += 1
+    finally:
+        bar.close()
+        env.close()
+        dataset.finalize()
+        if restore_bars:
+            enable_progress_bars()
+
+    info = {
+        "task": task,
+        "expert": type(expert.policy).__name__,
+        "obs_type": obs_type,
+        "image_size": image_size if obs_type == "pixels_state" else None,
+        "camera_name": camera_name if obs_type == "pixels_state" else None,
+        "fps": CONTROL_FPS,
+        "max_steps": max_steps,
+        "steps_after_success": steps_after_success,
+        "seeds": kept_seeds,
+        "failed_seeds": failed_seeds,
+        "episode_lengths": lengths,
+        "expert_success_rate": len(kept_seeds) / (len(kept_seeds) + len(failed_seeds)),
+    }
+    (root / DEMO_INFO_FILE).write_text(json.dumps(info, indent=2))
+    return root
+
+
+def _expert_episode(
+    env: MetaWorldEnv, expert: ScriptedExpert, seed: int, max_steps: int, steps_after_success: int
+) -> tuple[list[dict], bool]:
+    """Frames of one expert episode, and whether it succeeded."""
+    observation, _ = env.reset(seed=seed)
+    frames: list[dict] = []
+    steps_left: int | None = None
+    for _ in range(max_steps):
+        action = expert(env.raw_observation)
+        frame = {OBS_STATE: observation["agent_pos"], OBS_ENV_STATE: observation["environment_state"], ACTION: action}
+        for camera, image in observation.get("pixels", {}).items():
+            frame[f"{OBS_IMAGES}.{camera}"] = image
+        frame["task"] = env.task_description
+        frames.append(frame)
+        # Meta-World's env keeps going after a success; our wrapper's termination is ignored here so
+        # that the few frames after it are recorded too.
+        observation, _, _, truncated, info = env.step(action)
+        if steps_left is None and info["is_success"]:
+            steps_left = steps_after_success
+        elif steps_left is not None:
+            steps_left -= 1
+        if steps_left == 0 or (truncated and steps_left is None):
+            break
+    return frames, steps_left is not None
+
+
+def read_demo_info(root: str | Path) -> dict:
+    """The demo record `generate_metaworld_demos` wrote (task, kept `seeds`, `failed_seeds`, ...)."""
+    path = Path(root) / DEMO_INFO_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: {root} was not written by generate_metaworld_demos.")
+    return json.loads(path.read_text())

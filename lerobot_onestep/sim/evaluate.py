@@ -1,0 +1,286 @@
+"""Closed-loop evaluation of a LeRobot policy on a Meta-World task, along lerobot-eval's code path.
+
+Observations go env -> `preprocess_observation` -> env processors -> the checkpoint's preprocessor ->
+`policy.select_action` -> postprocessor -> env, exactly as in `lerobot.scripts.lerobot_eval.rollout`,
+which runs each batch of episodes. On top of lerobot-eval's numbers this reports a 95% Wilson interval
+for the success rate, episode lengths and the latency of each action-chunk prediction.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.envs import close_envs, make_env, make_env_pre_post_processors
+from lerobot.policies import make_policy, make_pre_post_processors
+from lerobot.scripts.lerobot_eval import rollout
+from lerobot.utils.random_utils import set_seed
+
+from .configs import METAWORLD_MAX_PATH_LENGTH, OneStepMetaworldEnvConfig
+from .demos import DEMO_INFO_FILE
+
+DEFAULT_EVAL_SEED_START = 1000  # lerobot-eval's default seed, far above the demo seeds 0, 1, ...
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (z = 1.96: 95%).
+
+    centre = (p + z^2 / 2n) / (1 + z^2 / n),  half = z sqrt(p (1 - p) / n + z^2 / 4n^2) / (1 + z^2 / n).
+    Unlike the normal approximation it stays inside [0, 1] and is not degenerate at p = 0 or 1.
+    """
+    if n <= 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+class ChunkLatency:
+    """Records the wall-clock time of every `predict_action_chunk` call of a policy while installed.
+
+    The wrapper is an instance attribute shadowing the method, so calls the policy makes on itself
+    (`select_action` -> `self.predict_action_chunk`) are timed too; it is removed on exit.
+    """
+
+    def __init__(self, policy: nn.Module):
+        self.policy = policy
+        self.ms: list[float] = []
+
+    def __enter__(self) -> ChunkLatency:
+        original = self.policy.predict_action_chunk
+
+        def timed(*args, **kwargs):
+            start = time.perf_counter()
+            chunk = original(*args, **kwargs)
+            if isinstance(chunk, torch.Tensor) and chunk.is_cuda:
+                torch.cuda.synchronize(chunk.device)
+            self.ms.append(1000.0 * (time.perf_counter() - start))
+            return chunk
+
+        self.policy.predict_action_chunk = timed
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if "predict_action_chunk" in vars(self.policy):
+            del self.policy.predict_action_chunk
+
+
+def evaluate_loaded_policy(
+    policy: nn.Module,
+    env_cfg: OneStepMetaworldEnvConfig,
+    seeds: Sequence[int],
+    *,
+    preprocessor: Callable | None = None,
+    postprocessor: Callable | None = None,
+    batch_size: int = 1,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Roll a policy out on `env_cfg`'s task once per seed and summarise the episodes.
+
+    Args:
+        policy: Any module with LeRobot's policy interface (`reset`, `select_action`,
+            `predict_action_chunk`); a `PreTrainedPolicy` in practice.
+        env_cfg: The environment; built with LeRobot's `make_env`.
+        seeds: One episode per seed.
+        preprocessor, postprocessor: The policy's processor pipelines (identity if None).
+        batch_size: Episodes run side by side in one vector env; extra slots of the last batch run on
+            the following seeds and are discarded.
+        progress: Show a tqdm progress bar over episodes.
+
+    Returns:
+        A dict with `n_episodes`, `successes`, `success_rate`, `success_ci95` (Wilson), `mean_episode_length`,
+        `median_chunk_latency_ms`, `n_chunks` and `per_episode` (seed, success, length, sum_reward).
+    """
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("evaluate_loaded_policy needs at least one seed.")
+    preprocessor = preprocessor or _identity
+    postprocessor = postprocessor or _identity
+    env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg, getattr(policy, "config", None))
+    envs = make_env(env_cfg, n_envs=batch_size, use_async_envs=False)
+    vec_env = envs[env_cfg.type][0]
+
+    per_episode: list[dict[str, Any]] = []
+    was_training = policy.training
+    policy.eval()
+    bar = tqdm(total=len(seeds), desc=f"eval {env_cfg.task}", unit="ep", disable=not progress)
+    try:
+        with ChunkLatency(policy) as latency, torch.no_grad():
+            for first in range(0, len(seeds), batch_size):
+                batch_seeds = seeds[first : first + batch_size]
+                padded = batch_seeds + [batch_seeds[-1] + 1 + i for i in range(batch_size - len(batch_seeds))]
+                data = rollout(
+                    env=vec_env,
+                    policy=policy,
+                    env_preprocessor=env_preprocessor,
+                    env_postprocessor=env_postprocessor,
+                    preprocessor=preprocessor,
+                    postprocessor=postprocessor,
+                    seeds=padded,
+                )
+                # `done` is cumulative: its first True is the episode's last step.
+                lengths = torch.argmax(data["done"].to(torch.int), dim=1) + 1
+                for i, seed in enumerate(batch_seeds):
+                    n = int(lengths[i])
+                    per_episode.append(
+                        {
+                            "seed": seed,
+                            "success": bool(data["success"][i, :n].any()),
+                            "length": n,
+                            "sum_reward": float(data["reward"][i, :n].sum()),
+                        }
+                    )
+                bar.update(len(batch_seeds))
+                bar.set_postfix(success=f"{np.mean([e['success'] for e in per_episode]):.2f}")
+    finally:
+        bar.close()
+        policy.train(was_training)
+        close_envs(envs)
+
+    n_success = sum(e["success"] for e in per_episode)
+    low, high = wilson_interval(n_success, len(per_episode))
+    return {
+        "task": env_cfg.task,
+        "n_episodes": len(per_episode),
+        "successes": n_success,
+        "success_rate": n_success / len(per_episode),
+        "success_ci95": [low, high],
+        "mean_episode_length": float(np.mean([e["length"] for e in per_episode])),
+        "median_chunk_latency_ms": float(np.median(latency.ms)) if latency.ms else float("nan"),
+        "n_chunks": len(latency.ms),
+        "seeds": [seeds[0], seeds[-1]],
+        "per_episode": per_episode,
+    }
+
+
+def _identity(x):
+    return x
+
+
+def demo_seeds_of_checkpoint(checkpoint_dir: str | Path, task: str) -> list[int]:
+    """Seeds of the `task` demonstrations a checkpoint was trained on, from the dataset its
+    train_config.json points to (empty when that dataset was not written by `generate_metaworld_demos`)."""
+    train_config = Path(checkpoint_dir) / "train_config.json"
+    if not train_config.exists():
+        return []
+    root = json.loads(train_config.read_text()).get("dataset", {}).get("root")
+    info_path = Path(root) / DEMO_INFO_FILE if root else None
+    if info_path is None or not info_path.exists():
+        return []
+    info = json.loads(info_path.read_text())
+    return list(info["seeds"]) if info.get("task") == task else []
+
+
+def check_disjoint_seeds(eval_seeds: Iterable[int], demo_seeds: Iterable[int]) -> None:
+    """Raise a ValueError if any evaluation seed is also a demonstration seed."""
+    overlap = sorted(set(eval_seeds) & set(demo_seeds))
+    if overlap:
+        shown = ", ".join(map(str, overlap[:10])) + (", ..." if len(overlap) > 10 else "")
+        raise ValueError(
+            f"{len(overlap)} evaluation seed(s) are also demonstration seeds ({shown}): the policy would be "
+            "scored on initial configurations it was trained on. Choose a seed_start past the demo seeds."
+        )
+
+
+def evaluate_policy(
+    checkpoint_dir: str | Path,
+    task: str,
+    n_episodes: int,
+    seed_start: int = DEFAULT_EVAL_SEED_START,
+    obs_type: str | None = None,
+    *,
+    num_inference_steps: int | None = None,
+    episode_length: int = METAWORLD_MAX_PATH_LENGTH,
+    exclude_seeds: Iterable[int] = (),
+    device: str | None = None,
+    batch_size: int = 1,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluate a saved LeRobot policy (any type) on a Meta-World task over seeds seed_start, seed_start + 1, ...
+
+    The checkpoint's processors are loaded with `make_pre_post_processors(policy_cfg, pretrained_path=...)`
+    and the policy with `make_policy`, as lerobot-eval does. The evaluation seeds must be disjoint from the
+    demonstration seeds recorded with the training dataset (found through the checkpoint's
+    train_config.json) and from `exclude_seeds`; overlapping seeds raise a ValueError.
+
+    Args:
+        checkpoint_dir: A `pretrained_model` directory (config.json, model.safetensors, processors).
+        task: Meta-World v3 task name.
+        n_episodes: Number of episodes, one per seed.
+        seed_start: First evaluation seed.
+        obs_type: "state" or "pixels_state"; default: "pixels_state" if the policy has camera inputs.
+        num_inference_steps: Override of the policy config's `num_inference_steps` (NFE), e.g. 1 or 10.
+        episode_length: Steps before an episode counts as a failure.
+        exclude_seeds: More seeds to refuse.
+        device: Torch device; default the checkpoint's, or "cpu" when CUDA is unavailable.
+        batch_size: Episodes run side by side.
+        progress: Show a progress bar.
+
+    Returns:
+        `evaluate_loaded_policy`'s summary plus `checkpoint`, `policy_type` and `num_inference_steps`.
+    """
+    checkpoint_dir = Path(checkpoint_dir)
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes={n_episodes} is invalid: expected an integer >= 1.")
+    seeds = list(range(seed_start, seed_start + n_episodes))
+    check_disjoint_seeds(seeds, [*demo_seeds_of_checkpoint(checkpoint_dir, task), *exclude_seeds])
+
+    policy_cfg = PreTrainedConfig.from_pretrained(checkpoint_dir)
+    policy_cfg.pretrained_path = checkpoint_dir
+    if device is None:
+        device = policy_cfg.device if torch.cuda.is_available() else "cpu"
+    policy_cfg.device = device
+    if num_inference_steps is not None:
+        if not hasattr(policy_cfg, "num_inference_steps"):
+            raise ValueError(
+                f"num_inference_steps={num_inference_steps} was given but policy type {policy_cfg.type!r} has no "
+                "num_inference_steps setting."
+            )
+        policy_cfg.num_inference_steps = num_inference_steps
+
+    cameras = [key.split(".")[-1] for key in policy_cfg.image_features]
+    if obs_type is None:
+        obs_type = "pixels_state" if cameras else "state"
+    env_kwargs: dict[str, Any] = {"task": task, "obs_type": obs_type, "episode_length": episode_length}
+    if cameras:
+        env_kwargs["camera_name"] = ",".join(cameras)
+        env_kwargs["image_size"] = int(next(iter(policy_cfg.image_features.values())).shape[-1])
+    env_cfg = OneStepMetaworldEnvConfig(**env_kwargs)
+
+    policy = make_policy(cfg=policy_cfg, env_cfg=env_cfg)
+    preprocessor, postprocessor = make_pre_post_processors(
+        policy_cfg=policy_cfg,
+        pretrained_path=str(checkpoint_dir),
+        preprocessor_overrides={
+            "device_processor": {"device": str(device)},
+            "rename_observations_processor": {"rename_map": {}},
+        },
+    )
+    set_seed(seed_start)
+    result = evaluate_loaded_policy(
+        policy,
+        env_cfg,
+        seeds,
+        preprocessor=preprocessor,
+        postprocessor=postprocessor,
+        batch_size=batch_size,
+        progress=progress,
+    )
+    return {
+        "checkpoint": str(checkpoint_dir),
+        "policy_type": policy_cfg.type,
+        "num_inference_steps": getattr(policy_cfg, "num_inference_steps", None),
+        **result,
+    }

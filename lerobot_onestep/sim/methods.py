@@ -1,0 +1,102 @@
+"""Benchmark methods: each name stands for lerobot-train flags and the NFE used at evaluation.
+
+Kept free of heavy imports so that the CLI can list and validate methods instantly.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from .train import CPU_MODEL_FLAGS
+
+ONESTEP_FLAGS = ("--policy.type=onestep_flow", *CPU_MODEL_FLAGS)
+# All three switches off: plain conditional flow matching over the whole batch (paper Eq. 3).
+PLAIN_FM_FLAGS = ("--policy.use_rcaf=false", "--policy.use_dtfc=false", "--policy.use_cfm=false")
+ABLATION_SWITCHES = {"+rcaf": "use_rcaf", "+dtfc": "use_dtfc", "+cfm": "use_cfm"}
+# LeRobot's Diffusion Policy with a U-Net small enough for a CPU, sampled with DDIM, and onestep_flow's
+# chunking (LeRobot 0.6.1 defaults to horizon 64 / 32 executed actions).
+DIFFUSION_FLAGS = (
+    "--policy.type=diffusion",
+    "--policy.horizon=16",
+    "--policy.n_action_steps=8",
+    "--policy.down_dims=[128,256,512]",
+    "--policy.noise_scheduler_type=DDIM",
+    "--policy.num_inference_steps=10",
+    "--policy.push_to_hub=false",
+)
+# Below this many steps a run counts as a CPU budget (see `short_run_flags`).
+SHORT_RUN_STEPS = 20_000
+SHORT_RUN_LR = 2e-4
+METHOD_HELP = (
+    "onestep_flow (1 NFE), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
+    "consistency target, 1 NFE), +rcaf / +dtfc / +cfm (plain FM plus one switch, 1 NFE), diffusion_ddimN "
+    "(LeRobot diffusion, N DDIM steps); append @N to evaluate at N NFE instead"
+)
+
+
+@dataclass(frozen=True)
+class Method:
+    """A named recipe: lerobot-train flags and the number of network calls (NFE) used at evaluation.
+
+    Methods with the same `run` share one training run (fm10 and fm1 are one model sampled two ways).
+    """
+
+    name: str
+    run: str
+    train_flags: tuple[str, ...]
+    num_inference_steps: int
+
+
+def resolve_method(name: str) -> Method:
+    """The `Method` a benchmark method name stands for (see METHOD_HELP)."""
+    base, at, nfe_text = name.strip().partition("@")
+    if at and not nfe_text.isdigit():
+        raise ValueError(f"Method {name!r}: the part after '@' must be a number of inference steps.")
+    if base == "onestep_flow":
+        run, flags, nfe = "onestep_flow", ONESTEP_FLAGS, 1
+    elif match := re.fullmatch(r"fm(\d+)", base):
+        run, flags, nfe = "fm", (*ONESTEP_FLAGS, *PLAIN_FM_FLAGS), int(match.group(1))
+    elif base == "maniflow":
+        run = "maniflow"
+        flags = (
+            *ONESTEP_FLAGS,
+            "--policy.consistency_target=maniflow",
+            "--policy.use_dtfc=false",
+            "--policy.use_cfm=false",
+        )
+        nfe = 1
+    elif base in ABLATION_SWITCHES:
+        switch = ABLATION_SWITCHES[base]
+        run = f"fm{base}"
+        flags = (*ONESTEP_FLAGS, *(f for f in PLAIN_FM_FLAGS if switch not in f), f"--policy.{switch}=true")
+        nfe = 1
+    elif match := re.fullmatch(r"diffusion_ddim(\d+)", base):
+        run, flags, nfe = "diffusion_ddim", DIFFUSION_FLAGS, int(match.group(1))
+    else:
+        raise ValueError(f"Unknown benchmark method {name!r}; expected one of: {METHOD_HELP}.")
+    if at:
+        nfe = int(nfe_text)
+    if nfe < 1:
+        raise ValueError(f"Method {name!r}: the number of inference steps must be >= 1; got {nfe}.")
+    return Method(name=name.strip(), run=run, train_flags=tuple(flags), num_inference_steps=nfe)
+
+
+def short_run_flags(method: Method, steps: int) -> tuple[str, ...]:
+    """Flags adapting a method's schedule to a CPU-budget run of `steps` steps.
+
+    onestep_flow: DTFC's curriculum defaults to 20,000 steps, 20% of lerobot-train's default run as in
+    the paper; a short run keeps the paper's 20% instead of never leaving the curriculum. Runs shorter
+    than SHORT_RUN_STEPS also use a peak learning rate of SHORT_RUN_LR instead of the paper's 5e-5,
+    which is tuned for 100k+ steps: on reach-v3 with 30 demos and 1000 steps it took 1-NFE success
+    from 0.84 to 0.94 (50 episodes each). (Its LR schedule is scaled to the run by LeRobot already.)
+    diffusion: LeRobot's 500 warm-up steps are capped at 5% of the run; its learning rate is kept.
+    """
+    if "--policy.type=onestep_flow" in method.train_flags:
+        flags = [f"--policy.freq_warmup_steps={steps // 5}"]
+        if steps < SHORT_RUN_STEPS:
+            flags.append(f"--policy.optimizer_lr={SHORT_RUN_LR}")
+        return tuple(flags)
+    if "--policy.type=diffusion" in method.train_flags:
+        return (f"--policy.scheduler_warmup_steps={min(500, steps // 20)}",)
+    return ()

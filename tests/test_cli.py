@@ -1,0 +1,122 @@
+"""The `lerobot-onestep` CLI: argument handling, method names, and the demo run end to end."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import pytest
+
+from conftest import lerobot_cli, run_cli
+
+from lerobot_onestep.cli import build_parser, main
+from lerobot_onestep.sim.methods import PLAIN_FM_FLAGS, resolve_method, short_run_flags
+
+TINY_POLICY_ARGS = [
+    "--policy-arg=--policy.n_layers=2",
+    "--policy-arg=--policy.dim_model=32",
+    "--policy-arg=--policy.n_heads=2",
+    "--policy-arg=--policy.timestep_embed_dim=16",
+]
+
+
+def test_methods_map_to_lerobot_train_flags_and_nfe():
+    fm10, fm1 = resolve_method("fm10"), resolve_method("fm1")
+    assert fm10.run == fm1.run  # trained once, evaluated at 10 and at 1 NFE
+    assert (fm10.num_inference_steps, fm1.num_inference_steps) == (10, 1)
+    assert set(PLAIN_FM_FLAGS) <= set(fm10.train_flags)
+
+    onestep = resolve_method("onestep_flow")
+    assert onestep.num_inference_steps == 1 and not any("use_" in f for f in onestep.train_flags)
+
+    maniflow = resolve_method("maniflow")
+    assert {"--policy.consistency_target=maniflow", "--policy.use_dtfc=false", "--policy.use_cfm=false"} <= set(
+        maniflow.train_flags
+    )
+
+    plus_dtfc = resolve_method("+dtfc")
+    assert "--policy.use_dtfc=true" in plus_dtfc.train_flags
+    assert {"--policy.use_rcaf=false", "--policy.use_cfm=false"} <= set(plus_dtfc.train_flags)
+    assert "--policy.use_dtfc=false" not in plus_dtfc.train_flags
+
+    ddim = resolve_method("diffusion_ddim10")
+    assert "--policy.type=diffusion" in ddim.train_flags and ddim.num_inference_steps == 10
+    assert {"--policy.noise_scheduler_type=DDIM", "--policy.horizon=16", "--policy.n_action_steps=8"} <= set(
+        ddim.train_flags
+    )
+    assert resolve_method("onestep_flow@4").num_inference_steps == 4
+
+
+def test_short_runs_scale_the_dtfc_curriculum_and_raise_the_learning_rate():
+    flags = short_run_flags(resolve_method("fm1"), 1000)
+    assert flags == ("--policy.freq_warmup_steps=200", "--policy.optimizer_lr=0.0002")
+    assert short_run_flags(resolve_method("onestep_flow"), 100_000) == ("--policy.freq_warmup_steps=20000",)
+    assert short_run_flags(resolve_method("diffusion_ddim10"), 1000) == ("--policy.scheduler_warmup_steps=50",)
+
+
+@pytest.mark.parametrize("name", ["bogus", "fm", "onestep_flow@x", "fm0"])
+def test_unknown_methods_are_refused(name):
+    with pytest.raises(ValueError, match="ethod"):
+        resolve_method(name)
+
+
+def test_bench_success_rejects_unknown_methods_before_doing_work(capsys):
+    with pytest.raises(SystemExit):
+        main(["bench", "success", "--methods", "onestep_flow,bogus", "--out", "unused"])
+    assert "bogus" in capsys.readouterr().err
+
+
+def test_demo_arguments():
+    args = build_parser().parse_args(["demo", "--fast", "--steps", "7", "--policy-arg=--policy.n_layers=2"])
+    assert args.fast and args.steps == 7 and args.episodes_train is None
+    assert args.policy_arg == ["--policy.n_layers=2"] and args.out == "outputs/demo"
+
+
+def test_bench_latency_delegates_to_the_latency_module(monkeypatch, tmp_path):
+    import lerobot_onestep.bench.latency as latency
+
+    calls = []
+    monkeypatch.setattr(latency, "run_latency", lambda **kwargs: calls.append(kwargs) or {})
+    assert main(["bench", "latency", "--quick", "--json", str(tmp_path / "lat.json")]) == 0
+    assert calls == [{"quick": True, "json_path": str(tmp_path / "lat.json")}]
+
+
+@pytest.mark.slow
+def test_demo_runs_end_to_end_and_lerobot_eval_accepts_the_env(tmp_path):
+    out = tmp_path / "demo"
+    args = ["demo", "--out", str(out), "--steps", "4", "--episodes-train", "3", "--episodes-eval", "2"]
+    args += ["--episode-length", "30", "--batch-size", "8", *TINY_POLICY_ARGS]
+    run_cli([lerobot_cli("lerobot-onestep"), *args], cwd=tmp_path)
+
+    results = json.loads((out / "results.json").read_text())
+    rows = results["results"]
+    assert [r["num_inference_steps"] for r in rows] == [1, 10]
+    for row in rows:
+        assert row["n_episodes"] == 2 and 0.0 <= row["success_rate"] <= 1.0
+        assert row["success_ci95"][0] <= row["success_rate"] <= row["success_ci95"][1]
+        assert row["median_chunk_latency_ms"] > 0
+        assert not {e["seed"] for e in row["per_episode"]} & set(results["demo_seeds"])
+    assert (out / "success.png").stat().st_size > 0
+    assert "| onestep_flow@1 " in (out / "results.md").read_text()
+
+    # The same checkpoint through LeRobot's own lerobot-eval and our registered env type.
+    eval_dir = tmp_path / "eval"
+    shim = "import lerobot_onestep.sim; from lerobot.scripts.lerobot_eval import main; main()"
+    run_cli(
+        [
+            sys.executable,
+            "-c",
+            shim,
+            f"--policy.path={results['checkpoint']}",
+            "--env.type=onestep_metaworld",
+            "--env.task=reach-v3",
+            "--env.episode_length=20",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--eval.recording=true",  # lerobot-eval's only switch that stops it from rendering videos
+            f"--output_dir={eval_dir}",
+        ],
+        cwd=tmp_path,
+    )
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
