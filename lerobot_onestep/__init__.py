@@ -5,9 +5,10 @@ automatically through the discovery module `lerobot_policy_onestep_flow`.
 """
 
 from .configuration_onestep_flow import OneStepFlowConfig
+from .sim import OneStepMetaworldEnvConfig  # registers --env.type=onestep_metaworld (light: no MuJoCo import)
 
 __version__ = "0.1.0"
-__all__ = ["OneStepFlowConfig", "OneStepFlowPolicy", "make_onestep_flow_pre_post_processors", "__version__"]
+__all__ = ["OneStepFlowConfig", "OneStepMetaworldEnvConfig", "OneStepFlowPolicy", "make_onestep_flow_pre_post_processors", "__version__"]
 
 
 def __getattr__(name: str):

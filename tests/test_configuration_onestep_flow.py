@@ -132,3 +132,15 @@ def test_validate_features_rejects_mismatched_cameras_and_oversized_crop():
 def test_min_batch_size():
     assert OneStepFlowConfig().min_batch_size() == 3  # round(3 * 0.75) = 2 flow + 1 consistency
     assert OneStepFlowConfig(use_rcaf=False, use_cfm=False, use_dtfc=False).min_batch_size() == 1
+
+
+def test_plugin_discovery_registers_the_benchmark_env_type():
+    code = (
+        "from lerobot.utils.import_utils import register_third_party_plugins\n"
+        "from lerobot.envs.configs import EnvConfig\n"
+        "register_third_party_plugins()\n"
+        "print('onestep_metaworld' in EnvConfig.get_known_choices())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().splitlines()[-1] == "True"
