@@ -113,7 +113,8 @@ def test_demo_runs_end_to_end_and_lerobot_eval_accepts_the_env(tmp_path):
             "--env.episode_length=20",
             "--eval.n_episodes=1",
             "--eval.batch_size=1",
-            "--eval.recording=true",  # lerobot-eval's only switch that stops it from rendering videos
+            # lerobot-eval's only switch against rendering videos (it breaks beyond one batch of episodes).
+            "--eval.recording=true",
             f"--output_dir={eval_dir}",
         ],
         cwd=tmp_path,

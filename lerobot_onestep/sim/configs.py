@@ -64,9 +64,11 @@ class OneStepMetaworldEnvConfig(EnvConfig):
         render_size: Height and width of the frames `render()` returns, which lerobot-eval writes to
             its videos.
 
-    lerobot-eval (0.6.1) renders videos of the first 10 episodes whatever the obs_type; the only switch
-    that stops it is `--eval.recording=true`, which records the rollouts as a LeRobotDataset instead.
-    Its default `--eval.use_async_envs=true` works: workers rebuild the env from GYM_ID.
+    lerobot-eval (0.6.1) renders videos of the first 10 episodes (frames from `render()`) whatever the
+    obs_type. Its only switch against that, `--eval.recording=true`, records the rollouts as a
+    LeRobotDataset instead but fails with FileExistsError as soon as there is more than one batch of
+    episodes (n_episodes > eval.batch_size). Its default `--eval.use_async_envs=true` works: workers
+    rebuild the env from GYM_ID.
     """
 
     task: str = "push-v3"
