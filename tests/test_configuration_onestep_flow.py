@@ -17,6 +17,13 @@ def test_registered_under_onestep_flow():
     assert OneStepFlowConfig().type == "onestep_flow"
 
 
+def last_line_of_fresh_interpreter(code: str) -> str:
+    """Run `code` in a new Python process (nothing imported yet) and return its last output line."""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout.strip().splitlines()[-1]
+
+
 def test_lerobot_discovers_the_plugin_by_distribution_name():
     # A fresh interpreter that never imports lerobot_onestep itself: LeRobot's own plugin discovery
     # must import the distribution `lerobot_policy_onestep_flow` and so register the policy type.
@@ -28,9 +35,7 @@ def test_lerobot_discovers_the_plugin_by_distribution_name():
         "from lerobot.policies.factory import get_policy_class\n"
         "print(get_policy_class('onestep_flow').__name__)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.strip().splitlines()[-1] == "OneStepFlowPolicy"
+    assert last_line_of_fresh_interpreter(code) == "OneStepFlowPolicy"
 
 
 def test_defaults_are_the_papers():
@@ -141,6 +146,4 @@ def test_plugin_discovery_registers_the_benchmark_env_type():
         "register_third_party_plugins()\n"
         "print('onestep_metaworld' in EnvConfig.get_known_choices())\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.strip().splitlines()[-1] == "True"
+    assert last_line_of_fresh_interpreter(code) == "True"
