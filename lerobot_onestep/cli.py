@@ -71,6 +71,12 @@ def _add_bench_parser(subparsers) -> None:
     s.add_argument("--demos", type=int, default=30, help="demonstration episodes per task (default 30)")
     s.add_argument("--batch-size", type=int, default=64, help="training batch size (default 64)")
     s.add_argument("--episode-length", type=int, default=500, help="evaluation steps before failure (default 500)")
+    s.add_argument(
+        "--size",
+        default="cpu",
+        choices=["cpu", "bench"],
+        help="model size of every method: cpu (DiTX 4x256, 6.9M) or bench (DiTX 4x128, 1.8M), diffusion matched; default cpu",
+    )
     s.add_argument("--out", default="outputs/bench_success", help="output directory (default outputs/bench_success)")
 
     lat = kinds.add_parser("latency", help="per-chunk inference latency of onestep_flow and baselines")
@@ -132,7 +138,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
         try:
             for method in methods:
-                resolve_method(method)
+                resolve_method(method, args.size)
         except ValueError as err:
             parser.error(str(err))
         run_success_benchmark(
@@ -144,6 +150,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             demos=_positive(parser, "--demos", args.demos),
             batch_size=_positive(parser, "--batch-size", args.batch_size),
             episode_length=args.episode_length,
+            size=args.size,
         )
         return 0
 

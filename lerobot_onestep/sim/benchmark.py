@@ -119,22 +119,25 @@ def run_success_benchmark(
     episode_length: int = 500,
     seed_start: int = DEFAULT_EVAL_SEED_START,
     eval_threads: int = 1,
+    size: str = "cpu",
 ) -> list[dict[str, Any]]:
     """Train every method on the same demonstrations and steps, evaluate each on the same seeds.
 
     Per task: `out`/data/<task>, then one lerobot-train run per distinct `Method.run` under
     `out`/train/<task>/<run>. The report (results.json, results.md, success.png in `out`) is rewritten
     after every evaluation so that an interrupted benchmark keeps what it measured. Evaluation runs on
-    `eval_threads` torch threads, as in `run_demo`.
+    `eval_threads` torch threads, as in `run_demo`. `size` is the model size of every method
+    (`methods.SIZES`).
     """
     out = Path(out)
     torch.set_num_threads(eval_threads)
-    resolved = [resolve_method(m) for m in methods]
+    resolved = [resolve_method(m, size) for m in methods]
     rows: list[dict[str, Any]] = []
     meta = {
         "tasks": list(tasks),
         "methods": [m.name for m in resolved],
         "steps": steps,
+        "size": size,
         "batch_size": batch_size,
         "demos": demos,
         "episodes": episodes,

@@ -10,6 +10,16 @@ from dataclasses import dataclass
 
 from .train import CPU_MODEL_FLAGS
 
+# Model sizes of a benchmark: onestep_flow's DiTX and a LeRobot diffusion U-Net of about the same
+# parameter count (state observations: 4-d state + 17-d environment state).
+#   cpu:   DiTX 4 layers x 256 (6.9M parameters), U-Net down_dims 80/160/320 (6.9M); the demo's size.
+#   bench: DiTX 4 layers x 128 (1.8M), U-Net down_dims 40/80/160 (2.0M). A training step at this size
+#          takes about as long as LeRobotDataset takes to load a batch of 64 (0.2 s), so a multi-task
+#          table fits a CPU session; at cpu size a step is 3x longer.
+SIZES = {
+    "cpu": (CPU_MODEL_FLAGS, "[80,160,320]"),
+    "bench": (("--policy.n_layers=4", "--policy.dim_model=128", "--policy.n_heads=4"), "[40,80,160]"),
+}
 ONESTEP_FLAGS = ("--policy.type=onestep_flow", *CPU_MODEL_FLAGS)
 # All three switches off: plain conditional flow matching over the whole batch (paper Eq. 3).
 PLAIN_FM_FLAGS = ("--policy.use_rcaf=false", "--policy.use_dtfc=false", "--policy.use_cfm=false")
@@ -20,7 +30,7 @@ DIFFUSION_FLAGS = (
     "--policy.type=diffusion",
     "--policy.horizon=16",
     "--policy.n_action_steps=8",
-    "--policy.down_dims=[128,256,512]",
+    "--policy.down_dims=[80,160,320]",
     "--policy.noise_scheduler_type=DDIM",
     "--policy.num_inference_steps=10",
     "--policy.push_to_hub=false",
@@ -48,8 +58,10 @@ class Method:
     num_inference_steps: int
 
 
-def resolve_method(name: str) -> Method:
-    """The `Method` a benchmark method name stands for (see METHOD_HELP)."""
+def resolve_method(name: str, size: str = "cpu") -> Method:
+    """The `Method` a benchmark method name stands for (see METHOD_HELP), at model size `size` (SIZES)."""
+    if size not in SIZES:
+        raise ValueError(f"Unknown model size {size!r}; expected one of {sorted(SIZES)}.")
     base, at, nfe_text = name.strip().partition("@")
     if at and not nfe_text.isdigit():
         raise ValueError(f"Method {name!r}: the part after '@' must be a number of inference steps.")
@@ -75,11 +87,25 @@ def resolve_method(name: str) -> Method:
         run, flags, nfe = "diffusion_ddim", DIFFUSION_FLAGS, int(match.group(1))
     else:
         raise ValueError(f"Unknown benchmark method {name!r}; expected one of: {METHOD_HELP}.")
+    flags = _sized(flags, size)
     if at:
         nfe = int(nfe_text)
     if nfe < 1:
         raise ValueError(f"Method {name!r}: the number of inference steps must be >= 1; got {nfe}.")
     return Method(name=name.strip(), run=run, train_flags=tuple(flags), num_inference_steps=nfe)
+
+
+def _sized(flags: tuple[str, ...], size: str) -> tuple[str, ...]:
+    """`flags` (written at cpu size) with the model-size flags of `size`."""
+    model_flags, down_dims = SIZES[size]
+    out = []
+    for flag in flags:
+        if flag in CPU_MODEL_FLAGS:
+            flag = model_flags[CPU_MODEL_FLAGS.index(flag)]
+        elif flag.startswith("--policy.down_dims="):
+            flag = f"--policy.down_dims={down_dims}"
+        out.append(flag)
+    return tuple(out)
 
 
 def short_run_flags(method: Method, steps: int) -> tuple[str, ...]:
