@@ -53,6 +53,7 @@ def _add_demo_parser(subparsers) -> None:
 
 def _add_bench_parser(subparsers) -> None:
     from .sim.methods import METHOD_HELP
+    from .sim.tasks import TASK_HELP
 
     bench = subparsers.add_parser("bench", help="benchmarks: success (Meta-World) or latency")
     kinds = bench.add_subparsers(dest="bench", required=True)
@@ -62,7 +63,7 @@ def _add_bench_parser(subparsers) -> None:
         help="train each method on the same demos and steps, evaluate on the same seeds",
         description=f"Methods: {METHOD_HELP}.",
     )
-    s.add_argument("--tasks", nargs="+", default=["push-v3"], help="Meta-World v3 tasks (default push-v3)")
+    s.add_argument("--tasks", nargs="+", default=["push-v3"], help=f"benchmark tasks: {TASK_HELP} (default push-v3)")
     s.add_argument(
         "--methods", default="onestep_flow,fm10,fm1", help="comma-separated methods (default onestep_flow,fm10,fm1)"
     )
@@ -70,7 +71,23 @@ def _add_bench_parser(subparsers) -> None:
     s.add_argument("--episodes", type=int, default=50, help="evaluation episodes per method (default 50)")
     s.add_argument("--demos", type=int, default=30, help="demonstration episodes per task (default 30)")
     s.add_argument("--batch-size", type=int, default=64, help="training batch size (default 64)")
-    s.add_argument("--episode-length", type=int, default=500, help="evaluation steps before failure (default 500)")
+    s.add_argument(
+        "--episode-length", type=int, help="evaluation steps before failure (default: each task's horizon)"
+    )
+    s.add_argument(
+        "--obs-type",
+        default="state",
+        choices=["state", "pixels_state"],
+        help="state, or pixels_state to add a camera (the image track); default state",
+    )
+    s.add_argument("--image-size", type=int, default=84, help="camera image side with pixels_state (default 84)")
+    s.add_argument(
+        "--train-arg",
+        action="append",
+        default=[],
+        metavar="FLAG",
+        help="extra lerobot-train flag for every method, repeatable, e.g. --train-arg=--policy.n_obs_steps=1",
+    )
     s.add_argument(
         "--size",
         default="cpu",
@@ -135,10 +152,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         from .sim.benchmark import run_success_benchmark
         from .sim.methods import resolve_method
 
+        from .sim.tasks import get_task
+
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
         try:
             for method in methods:
                 resolve_method(method, args.size)
+            for task in args.tasks:
+                get_task(task).env_config(obs_type=args.obs_type)
         except ValueError as err:
             parser.error(str(err))
         run_success_benchmark(
@@ -151,6 +172,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             batch_size=_positive(parser, "--batch-size", args.batch_size),
             episode_length=args.episode_length,
             size=args.size,
+            obs_type=args.obs_type,
+            image_size=_positive(parser, "--image-size", args.image_size),
+            extra_flags=args.train_arg,
         )
         return 0
 

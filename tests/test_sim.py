@@ -18,7 +18,7 @@ from lerobot.envs.utils import env_to_policy_features
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_onestep.sim import OneStepMetaworldEnvConfig
-from lerobot_onestep.sim.demos import generate_metaworld_demos, read_demo_info
+from lerobot_onestep.sim.demos import generate_demos, read_demo_info
 from lerobot_onestep.sim.evaluate import (
     ChunkLatency,
     check_disjoint_seeds,
@@ -64,7 +64,7 @@ class StillPolicy(ExpertPolicy):
 @pytest.fixture(scope="module")
 def demo_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("demos") / "reach"
-    return generate_metaworld_demos(TASK, 3, root, seed_start=0, max_steps=DEMO_MAX_STEPS, progress=False)
+    return generate_demos(TASK, 3, root, seed_start=0, max_steps=DEMO_MAX_STEPS, progress=False)
 
 
 # ========= env and EnvConfig =========
@@ -185,7 +185,7 @@ def test_demos_hold_only_successful_episodes_and_record_their_seeds(demo_root):
 
 def test_demos_refuse_an_existing_dataset(demo_root):
     with pytest.raises(FileExistsError, match="overwrite"):
-        generate_metaworld_demos(TASK, 1, demo_root, progress=False)
+        generate_demos(TASK, 1, demo_root, progress=False)
 
 
 # ========= evaluation =========

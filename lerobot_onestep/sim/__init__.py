@@ -11,7 +11,7 @@ __all__ = [
     "OneStepMetaworldEnvConfig",
     "MetaWorldEnv",
     "ScriptedExpert",
-    "generate_metaworld_demos",
+    "generate_demos",
     "read_demo_info",
     "evaluate_policy",
     "evaluate_loaded_policy",
@@ -21,7 +21,7 @@ __all__ = [
 _LAZY = {
     "MetaWorldEnv": "metaworld_env",
     "ScriptedExpert": "metaworld_env",
-    "generate_metaworld_demos": "demos",
+    "generate_demos": "demos",
     "read_demo_info": "demos",
     "evaluate_policy": "evaluate",
     "evaluate_loaded_policy": "evaluate",

@@ -1,6 +1,6 @@
 """The pipelines behind `lerobot-onestep`: the reach-v3 demo and the success-rate comparison of methods.
 
-Both run the same three stages: scripted-expert demonstrations (`generate_metaworld_demos`), training
+Both run the same three stages: scripted-expert demonstrations (`generate_demos`), training
 with the real `lerobot-train` CLI (`train_policy`), and closed-loop evaluation on seeds disjoint from the
 demonstrations (`evaluate_policy`).
 """
@@ -15,23 +15,24 @@ from typing import Any
 
 import torch
 
-from .demos import generate_metaworld_demos, read_demo_info
+from .demos import generate_demos, read_demo_info
 from .evaluate import DEFAULT_EVAL_SEED_START, evaluate_policy
 from .methods import resolve_method, short_run_flags
 from .report import markdown_table, write_report
 from .train import train_policy
 
 
-def prepare_demos(task: str, root: Path, n_episodes: int) -> Path:
-    """State demonstrations of `task` at `root`, reusing the ones already there if they match."""
+def prepare_demos(task: str, root: Path, n_episodes: int, obs_type: str = "state", image_size: int = 96) -> Path:
+    """Demonstrations of `task` at `root`, reusing the ones already there if they match."""
     try:
         info = read_demo_info(root)
-        if info["task"] == task and len(info["seeds"]) == n_episodes and info["obs_type"] == "state":
+        same_images = obs_type == "state" or info["image_size"] == image_size
+        if info["task"] == task and len(info["seeds"]) == n_episodes and info["obs_type"] == obs_type and same_images:
             print(f"Reusing {n_episodes} {task} demonstrations in {root}")
             return root
     except (FileNotFoundError, KeyError, ValueError):
         pass
-    return generate_metaworld_demos(task, n_episodes, root, overwrite=True)
+    return generate_demos(task, n_episodes, root, obs_type=obs_type, image_size=image_size, overwrite=True)
 
 
 def _fresh_dir(path: Path) -> Path:
@@ -116,10 +117,13 @@ def run_success_benchmark(
     episodes: int,
     demos: int,
     batch_size: int = 64,
-    episode_length: int = 500,
+    episode_length: int | None = None,
     seed_start: int = DEFAULT_EVAL_SEED_START,
     eval_threads: int = 1,
     size: str = "cpu",
+    obs_type: str = "state",
+    image_size: int = 84,
+    extra_flags: Sequence[str] = (),
 ) -> list[dict[str, Any]]:
     """Train every method on the same demonstrations and steps, evaluate each on the same seeds.
 
@@ -127,7 +131,9 @@ def run_success_benchmark(
     `out`/train/<task>/<run>. The report (results.json, results.md, success.png in `out`) is rewritten
     after every evaluation so that an interrupted benchmark keeps what it measured. Evaluation runs on
     `eval_threads` torch threads, as in `run_demo`. `size` is the model size of every method
-    (`methods.SIZES`).
+    (`methods.SIZES`); `obs_type="pixels_state"` adds a camera of `image_size` pixels to the demos and
+    the policies (the image track); `extra_flags` go to every lerobot-train run; `episode_length` is
+    each task's horizon unless given.
     """
     out = Path(out)
     torch.set_num_threads(eval_threads)
@@ -138,6 +144,9 @@ def run_success_benchmark(
         "methods": [m.name for m in resolved],
         "steps": steps,
         "size": size,
+        "obs_type": obs_type,
+        "image_size": image_size if obs_type != "state" else None,
+        "extra_flags": list(extra_flags),
         "batch_size": batch_size,
         "demos": demos,
         "episodes": episodes,
@@ -146,10 +155,10 @@ def run_success_benchmark(
         "train_s": {},
     }
     for task in tasks:
-        data_root = prepare_demos(task, out / "data" / task, demos)
+        data_root = prepare_demos(task, out / "data" / task, demos, obs_type, image_size)
         for run in dict.fromkeys(m.run for m in resolved):
             run_methods = [m for m in resolved if m.run == run]
-            flags = (*run_methods[0].train_flags, *short_run_flags(run_methods[0], steps))
+            flags = (*run_methods[0].train_flags, *short_run_flags(run_methods[0], steps), *extra_flags)
             names = ", ".join(m.name for m in run_methods)
             print(f"[{task}] training {run} ({names}) for {steps} steps ...", flush=True)
             t = time.perf_counter()
@@ -166,7 +175,7 @@ def run_success_benchmark(
                     episode_length=episode_length,
                 )
                 rows.append({"method": method.name, "train_flags": list(flags), **result})
-                write_report(rows, out, meta, title=f"Meta-World success ({steps} steps, {demos} demos)")
+                write_report(rows, out, meta, title=f"Success rates ({steps} steps, {demos} demos)")
                 print(markdown_table(rows[-1:]).splitlines()[-1], flush=True)
     print("\n" + markdown_table(rows) + "\n")
     return rows

@@ -8,6 +8,7 @@ the config with LeRobot and the env with gymnasium, costs almost nothing: `lerob
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import gymnasium as gym
 
@@ -35,81 +36,76 @@ def parse_cameras(camera_name: str) -> list[str]:
     return [name.strip() for name in camera_name.split(",") if name.strip()]
 
 
-@EnvConfig.register_subclass("onestep_metaworld")
 @dataclass
-class OneStepMetaworldEnvConfig(EnvConfig):
-    """A Meta-World v3 task with LeRobot-style state (and optionally camera) observations.
+class OneStepSimEnvConfig(EnvConfig):
+    """What the benchmark's simulated envs share: LeRobot-style state (and optional camera) observations.
 
-    Unlike LeRobot's `metaworld` env (480x480 pixels + 4-d agent position only), this one exposes the
-    object and goal positions as `observation.environment_state`, so that a policy can be trained and
-    evaluated from states on a CPU, and renders small camera images only when asked to.
+    A subclass names its gymnasium id, observation sizes and horizon in the class variables below and
+    checks its `task` in `validate_task`; the gymnasium env it points to takes exactly `gym_kwargs` and
+    returns dict observations "agent_pos" (AGENT_POS_DIM,), "environment_state" (ENV_STATE_DIM,) and,
+    with obs_type="pixels_state", "pixels": {camera: (image_size, image_size, 3) uint8}, with
+    `info["is_success"]` set on the step that succeeds (which terminates the episode).
 
     Observations (gymnasium keys -> LeRobot keys through `features_map`):
-        agent_pos -> observation.state: hand position (x, y, z) and gripper opening, obs[:4] of Meta-World's
-            39-d observation.
-        environment_state -> observation.environment_state (17-d): obs[4:18] (first object position and
-            quaternion, second object position and quaternion, zeros where a task has fewer objects)
-            followed by the goal position obs[36:39].
+        agent_pos -> observation.state; environment_state -> observation.environment_state;
         pixels/<camera> -> observation.images.<camera> (only with obs_type="pixels_state").
 
     Args:
-        task: Meta-World v3 task name, e.g. "push-v3".
-        fps: Control rate; Meta-World steps its simulation at 80 Hz (frame_skip 5 of 2.5 ms).
-        episode_length: Steps before an episode is truncated; at most Meta-World's horizon of 500. An
-            episode terminates earlier, as a success, as soon as the env's `info["success"]` is set.
-        obs_type: "state" (agent_pos + environment_state) or "pixels_state" (the same plus cameras).
+        task: The env's task name.
+        fps: Control rate.
+        episode_length: Steps before an episode is truncated; at most MAX_EPISODE_LENGTH. An episode
+            terminates earlier, as a success, as soon as the env's `info["is_success"]` is set.
+        obs_type: One of OBS_TYPES: "state" (agent_pos + environment_state) or "pixels_state" (the same
+            plus cameras).
         image_size: Height and width of the camera observations (obs_type="pixels_state").
-        camera_name: Meta-World camera(s) for the observations, comma-separated (e.g. "corner2",
-            "corner2,gripperPOV").
+        camera_name: Camera(s) for the observations, comma-separated.
         render_size: Height and width of the frames `render()` returns, which lerobot-eval writes to
             its videos.
-
-    lerobot-eval (0.6.1) renders videos of the first 10 episodes (frames from `render()`) whatever the
-    obs_type. Its only switch against that, `--eval.recording=true`, records the rollouts as a
-    LeRobotDataset instead but fails with FileExistsError as soon as there is more than one batch of
-    episodes (n_episodes > eval.batch_size). Its default `--eval.use_async_envs=true` works: workers
-    rebuild the env from GYM_ID.
     """
 
-    task: str = "push-v3"
-    fps: int = 80
-    episode_length: int = METAWORLD_MAX_PATH_LENGTH
+    GYM_ID: ClassVar[str] = ""
+    ACTION_DIM: ClassVar[int] = 0
+    AGENT_POS_DIM: ClassVar[int] = 0
+    ENV_STATE_DIM: ClassVar[int] = 0
+    MAX_EPISODE_LENGTH: ClassVar[int] = 0
+    OBS_TYPES: ClassVar[tuple[str, ...]] = OBS_TYPES
+
+    task: str = ""
+    fps: int = 30
+    episode_length: int = 0
     obs_type: str = "state"
     image_size: int = 96
-    camera_name: str = "corner2"
+    camera_name: str = ""
     render_size: int = 256
-    features: dict[str, PolicyFeature] = field(
-        default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
-    )
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(
         default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "environment_state": OBS_ENV_STATE}
     )
 
+    def validate_task(self) -> None:
+        """Raise a ValueError if `self.task` is not a task of this env."""
+
     def __post_init__(self):
-        if self.obs_type not in OBS_TYPES:
+        name = type(self).__name__
+        if self.obs_type not in self.OBS_TYPES:
+            raise ValueError(f"{name}.obs_type={self.obs_type!r} is invalid: expected one of {self.OBS_TYPES}.")
+        self.validate_task()
+        if not 1 <= self.episode_length <= self.MAX_EPISODE_LENGTH:
             raise ValueError(
-                f"OneStepMetaworldEnvConfig.obs_type={self.obs_type!r} is invalid: expected one of {OBS_TYPES}."
+                f"{name}.episode_length={self.episode_length} is invalid: expected an integer in "
+                f"[1, {self.MAX_EPISODE_LENGTH}]."
             )
-        if not isinstance(self.task, str) or not self.task.endswith("-v3"):
+        for attr in ("image_size", "render_size", "fps"):
+            if getattr(self, attr) < 1:
+                raise ValueError(f"{name}.{attr}={getattr(self, attr)} is invalid: expected >= 1.")
+        if (self.obs_type == "pixels_state" or self.camera_name.strip()) and not parse_cameras(self.camera_name):
             raise ValueError(
-                f"OneStepMetaworldEnvConfig.task={self.task!r} is invalid: expected a Meta-World v3 task name "
-                "such as 'push-v3'."
+                f"{name}.camera_name={self.camera_name!r} is invalid: expected one or more comma-separated "
+                "camera names."
             )
-        if not 1 <= self.episode_length <= METAWORLD_MAX_PATH_LENGTH:
-            raise ValueError(
-                f"OneStepMetaworldEnvConfig.episode_length={self.episode_length} is invalid: expected an integer in "
-                f"[1, {METAWORLD_MAX_PATH_LENGTH}] (Meta-World refuses to step past {METAWORLD_MAX_PATH_LENGTH})."
-            )
-        for name in ("image_size", "render_size", "fps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"OneStepMetaworldEnvConfig.{name}={getattr(self, name)} is invalid: expected >= 1.")
-        if not parse_cameras(self.camera_name):
-            raise ValueError(
-                f"OneStepMetaworldEnvConfig.camera_name={self.camera_name!r} is invalid: expected one or more "
-                "comma-separated camera names such as 'corner2'."
-            )
-        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(AGENT_POS_DIM,))
-        self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(ENV_STATE_DIM,))
+        self.features[ACTION] = PolicyFeature(type=FeatureType.ACTION, shape=(self.ACTION_DIM,))
+        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(self.AGENT_POS_DIM,))
+        self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(self.ENV_STATE_DIM,))
         if self.obs_type == "pixels_state":
             for camera in parse_cameras(self.camera_name):
                 self.features[f"pixels/{camera}"] = PolicyFeature(
@@ -119,12 +115,12 @@ class OneStepMetaworldEnvConfig(EnvConfig):
 
     @property
     def package_name(self) -> str:
-        # Imported by `EnvConfig.create_envs` if GYM_ID is missing from gymnasium's registry.
+        # Imported by `EnvConfig.create_envs` if the gym id is missing from gymnasium's registry.
         return "lerobot_onestep.sim"
 
     @property
     def gym_id(self) -> str:
-        return GYM_ID
+        return self.GYM_ID
 
     @property
     def gym_kwargs(self) -> dict:
@@ -136,3 +132,51 @@ class OneStepMetaworldEnvConfig(EnvConfig):
             "camera_name": self.camera_name,
             "render_size": self.render_size,
         }
+
+
+@EnvConfig.register_subclass("onestep_metaworld")
+@dataclass
+class OneStepMetaworldEnvConfig(OneStepSimEnvConfig):
+    """A Meta-World v3 task with LeRobot-style state (and optionally camera) observations.
+
+    Unlike LeRobot's `metaworld` env (480x480 pixels + 4-d agent position only), this one exposes the
+    object and goal positions as `observation.environment_state`, so that a policy can be trained and
+    evaluated from states on a CPU, and renders small camera images only when asked to.
+
+    Observations (see `OneStepSimEnvConfig`):
+        agent_pos (4-d): hand position (x, y, z) and gripper opening, obs[:4] of Meta-World's 39-d
+            observation.
+        environment_state (17-d): obs[4:18] (first object position and quaternion, second object position
+            and quaternion, zeros where a task has fewer objects) followed by the goal position obs[36:39].
+
+    Args:
+        task: Meta-World v3 task name, e.g. "push-v3".
+        fps: Control rate; Meta-World steps its simulation at 80 Hz (frame_skip 5 of 2.5 ms).
+        episode_length: At most Meta-World's horizon of 500 (its envs refuse to step past it).
+        camera_name: Meta-World camera(s), e.g. "corner2" or "corner2,gripperPOV".
+        (other fields: see `OneStepSimEnvConfig`)
+
+    lerobot-eval (0.6.1) renders videos of the first 10 episodes (frames from `render()`) whatever the
+    obs_type. Its only switch against that, `--eval.recording=true`, records the rollouts as a
+    LeRobotDataset instead but fails with FileExistsError as soon as there is more than one batch of
+    episodes (n_episodes > eval.batch_size). Its default `--eval.use_async_envs=true` works: workers
+    rebuild the env from GYM_ID.
+    """
+
+    GYM_ID: ClassVar[str] = GYM_ID
+    ACTION_DIM: ClassVar[int] = ACTION_DIM
+    AGENT_POS_DIM: ClassVar[int] = AGENT_POS_DIM
+    ENV_STATE_DIM: ClassVar[int] = ENV_STATE_DIM
+    MAX_EPISODE_LENGTH: ClassVar[int] = METAWORLD_MAX_PATH_LENGTH
+
+    task: str = "push-v3"
+    fps: int = 80
+    episode_length: int = METAWORLD_MAX_PATH_LENGTH
+    camera_name: str = "corner2"
+
+    def validate_task(self) -> None:
+        if not isinstance(self.task, str) or not self.task.endswith("-v3"):
+            raise ValueError(
+                f"OneStepMetaworldEnvConfig.task={self.task!r} is invalid: expected a Meta-World v3 task name "
+                "such as 'push-v3'."
+            )

@@ -1,4 +1,4 @@
-"""Demonstrations from Meta-World's scripted experts, written as a local LeRobotDataset."""
+"""Demonstrations from the benchmark tasks' scripted experts (see `tasks`), written as a local LeRobotDataset."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ from tqdm import tqdm
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
-from .configs import ACTION_DIM, AGENT_POS_DIM, ENV_STATE_DIM, METAWORLD_MAX_PATH_LENGTH, parse_cameras
-from .metaworld_env import CONTROL_FPS, MetaWorldEnv, ScriptedExpert
+from .configs import parse_cameras
+from .tasks import SimTask, get_task
 
 # Written next to LeRobot's own metadata; LeRobotDataset leaves other files in meta/ alone.
 DEMO_INFO_FILE = "meta/onestep_demos.json"
@@ -29,12 +29,21 @@ ENV_STATE_NAMES = [
 ACTION_NAMES = ["dx", "dy", "dz", "grip"]
 
 
-def dataset_features(obs_type: str, image_size: int, cameras: list[str]) -> dict[str, dict]:
-    """LeRobotDataset feature spec for `MetaWorldEnv` observations under their LeRobot names."""
+def dataset_features(
+    obs_type: str, image_size: int, cameras: list[str], task: SimTask | None = None
+) -> dict[str, dict]:
+    """LeRobotDataset feature spec for a task's env observations under their LeRobot names (Meta-World's
+    when `task` is None)."""
+    task = task or get_task("push-v3")
+    names = task.dataset_names()
     features = {
-        OBS_STATE: {"dtype": "float32", "shape": (AGENT_POS_DIM,), "names": STATE_NAMES},
-        OBS_ENV_STATE: {"dtype": "float32", "shape": (ENV_STATE_DIM,), "names": ENV_STATE_NAMES},
-        ACTION: {"dtype": "float32", "shape": (ACTION_DIM,), "names": ACTION_NAMES},
+        OBS_STATE: {"dtype": "float32", "shape": (len(names["state"]),), "names": names["state"]},
+        OBS_ENV_STATE: {
+            "dtype": "float32",
+            "shape": (len(names["environment_state"]),),
+            "names": names["environment_state"],
+        },
+        ACTION: {"dtype": "float32", "shape": (len(names["action"]),), "names": names["action"]},
     }
     if obs_type == "pixels_state":
         for camera in cameras:
@@ -46,7 +55,7 @@ def dataset_features(obs_type: str, image_size: int, cameras: list[str]) -> dict
     return features
 
 
-def generate_metaworld_demos(
+def generate_demos(
     task: str,
     n_episodes: int,
     root: str | Path,
@@ -54,35 +63,37 @@ def generate_metaworld_demos(
     seed_start: int = 0,
     obs_type: str = "state",
     image_size: int = 96,
-    camera_name: str = "corner2",
-    max_steps: int = METAWORLD_MAX_PATH_LENGTH,
-    steps_after_success: int = 5,
+    camera_name: str | None = None,
+    max_steps: int | None = None,
+    steps_after_success: int | None = None,
     max_attempts: int | None = None,
     repo_id: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
 ) -> Path:
-    """Record `n_episodes` successful scripted-expert episodes of a Meta-World task into a LeRobotDataset.
+    """Record `n_episodes` successful scripted-expert episodes of a benchmark task into a LeRobotDataset.
 
     Seeds seed_start, seed_start + 1, ... are tried in order; an episode is kept only if the expert
-    succeeds (Meta-World's `info["success"]`) within `max_steps`, and it is cut `steps_after_success`
+    succeeds (the env's own flag, e.g. Meta-World's `info["success"]`) within `max_steps`, and it is cut `steps_after_success`
     steps after the first success. Failed seeds are skipped until `n_episodes` episodes succeeded. Each
     frame holds the observation at step t and the expert's action at t, clipped to [-1, 1]. The seeds
     kept (one per episode, in episode order) and the seeds that failed go to `meta/onestep_demos.json`
-    (see `read_demo_info`), so evaluation can refuse to reuse them.
+    (see `read_demo_info`), so evaluation can refuse to reuse them; so does each episode's route when the
+    expert picks one (`expert.route`, the multimodal tasks).
 
     Args:
-        task: Meta-World v3 task name, e.g. "reach-v3".
+        task: Benchmark task name (`tasks.TASK_HELP`), e.g. "reach-v3".
         n_episodes: Number of successful episodes to record.
         root: Directory of the new dataset; must not exist unless `overwrite`.
         seed_start: First seed tried.
         obs_type: "state" or "pixels_state" (adds camera images, stored as PNG frames).
         image_size: Side of the camera images.
-        camera_name: Comma-separated Meta-World camera names.
-        max_steps: Steps allowed for the expert to succeed.
-        steps_after_success: Frames recorded after the first success.
+        camera_name: Comma-separated camera names; default the env config's.
+        max_steps: Steps allowed for the expert to succeed; default the env's horizon.
+        steps_after_success: Frames recorded after the first success; default 5 on Meta-World (which
+            keeps stepping after a success) and 0 elsewhere.
         max_attempts: Seeds tried before giving up; default 3 * n_episodes + 10.
-        repo_id: Dataset repo id stored in its metadata; default "local/metaworld_<task>".
+        repo_id: Dataset repo id stored in its metadata; default "local/<task>".
         overwrite: Delete an existing `root` first.
         progress: Show a tqdm progress bar.
 
@@ -100,22 +111,31 @@ def generate_metaworld_demos(
         root.rmdir()  # LeRobotDataset.create insists on creating the directory itself
     max_attempts = 3 * n_episodes + 10 if max_attempts is None else max_attempts
 
-    env = MetaWorldEnv(
-        task, obs_type=obs_type, episode_length=max_steps, image_size=image_size, camera_name=camera_name
-    )
-    expert = ScriptedExpert(task)
+    spec = get_task(task)
+    env_kwargs: dict = {"obs_type": obs_type, "image_size": image_size}
+    if camera_name is not None:
+        env_kwargs["camera_name"] = camera_name
+    if max_steps is not None:
+        env_kwargs["episode_length"] = max_steps
+    env_cfg = spec.env_config(**env_kwargs)  # validates the arguments, fills in the env's defaults
+    max_steps, camera_name = env_cfg.episode_length, env_cfg.camera_name
+    if steps_after_success is None:
+        steps_after_success = 5 if spec.suite == "metaworld" else 0
+    env = spec.make_env(**{k: v for k, v in env_cfg.gym_kwargs.items() if k != "task"})
+    expert = spec.make_expert()
     cameras = parse_cameras(camera_name)
     dataset = LeRobotDataset.create(
-        repo_id=repo_id or f"local/metaworld_{task}",
-        fps=CONTROL_FPS,
-        features=dataset_features(obs_type, image_size, cameras),
+        repo_id=repo_id or f"local/{task}",
+        fps=env_cfg.fps,
+        features=dataset_features(obs_type, image_size, cameras, spec),
         root=root,
-        robot_type="sawyer",
+        robot_type=spec.robot_type,
         use_videos=False,
         image_writer_threads=2 if obs_type == "pixels_state" else 0,
     )
 
     kept_seeds: list[int] = []
+    routes: list[str] = []
     failed_seeds: list[int] = []
     lengths: list[int] = []
     bar = tqdm(total=n_episodes, desc=f"{task} expert demos", unit="ep", disable=not progress)
@@ -136,6 +156,8 @@ def generate_metaworld_demos(
                     dataset.add_frame(frame)
                 dataset.save_episode()
                 kept_seeds.append(seed)
+                if getattr(expert, "route", None) is not None:
+                    routes.append(str(expert.route))
                 lengths.append(len(frames))
                 bar.update(1)
             else:
@@ -151,16 +173,17 @@ def generate_metaworld_demos(
 
     info = {
         "task": task,
-        "expert": type(expert.policy).__name__,
+        "expert": type(getattr(expert, "policy", expert)).__name__,
         "obs_type": obs_type,
         "image_size": image_size if obs_type == "pixels_state" else None,
         "camera_name": camera_name if obs_type == "pixels_state" else None,
-        "fps": CONTROL_FPS,
+        "fps": env_cfg.fps,
         "max_steps": max_steps,
         "steps_after_success": steps_after_success,
         "seeds": kept_seeds,
         "failed_seeds": failed_seeds,
         "episode_lengths": lengths,
+        **({"routes": routes} if routes else {}),
         "expert_success_rate": len(kept_seeds) / (len(kept_seeds) + len(failed_seeds)),
     }
     (root / DEMO_INFO_FILE).write_text(json.dumps(info, indent=2))
@@ -168,14 +191,15 @@ def generate_metaworld_demos(
 
 
 def _expert_episode(
-    env: MetaWorldEnv, expert: ScriptedExpert, seed: int, max_steps: int, steps_after_success: int
+    env, expert, seed: int, max_steps: int, steps_after_success: int
 ) -> tuple[list[dict], bool]:
     """Frames of one expert episode, and whether it succeeded."""
     observation, _ = env.reset(seed=seed)
+    expert.reset(seed)
     frames: list[dict] = []
     steps_left: int | None = None
     for _ in range(max_steps):
-        action = expert(env.raw_observation)
+        action = expert(env)
         frame = {OBS_STATE: observation["agent_pos"], OBS_ENV_STATE: observation["environment_state"], ACTION: action}
         for camera, image in observation.get("pixels", {}).items():
             frame[f"{OBS_IMAGES}.{camera}"] = image
@@ -183,7 +207,9 @@ def _expert_episode(
         frames.append(frame)
         # Meta-World's env keeps going after a success; our wrapper's termination is ignored here so
         # that the few frames after it are recorded too.
-        observation, _, _, truncated, info = env.step(action)
+        observation, _, terminated, truncated, info = env.step(action)
+        if terminated and not info["is_success"]:
+            break  # e.g. the point mass touched its obstacle
         if steps_left is None and info["is_success"]:
             steps_left = steps_after_success
         elif steps_left is not None:
@@ -193,9 +219,13 @@ def _expert_episode(
     return frames, steps_left is not None
 
 
+# The name of the first version, which recorded Meta-World tasks only.
+generate_metaworld_demos = generate_demos
+
+
 def read_demo_info(root: str | Path) -> dict:
-    """The demo record `generate_metaworld_demos` wrote (task, kept `seeds`, `failed_seeds`, ...)."""
+    """The demo record `generate_demos` wrote (task, kept `seeds`, `failed_seeds`, ...)."""
     path = Path(root) / DEMO_INFO_FILE
     if not path.exists():
-        raise FileNotFoundError(f"{path} not found: {root} was not written by generate_metaworld_demos.")
+        raise FileNotFoundError(f"{path} not found: {root} was not written by generate_demos.")
     return json.loads(path.read_text())

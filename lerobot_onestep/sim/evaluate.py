@@ -24,10 +24,12 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs import close_envs, make_env, make_env_pre_post_processors
 from lerobot.policies import make_policy, make_pre_post_processors
 from lerobot.scripts.lerobot_eval import rollout
+from lerobot.utils.constants import OBS_STATE
 from lerobot.utils.random_utils import set_seed
 
-from .configs import METAWORLD_MAX_PATH_LENGTH, OneStepMetaworldEnvConfig
+from .configs import OneStepSimEnvConfig
 from .demos import DEMO_INFO_FILE
+from .tasks import get_task
 
 DEFAULT_EVAL_SEED_START = 1000  # lerobot-eval's default seed, far above the demo seeds 0, 1, ...
 
@@ -79,13 +81,14 @@ class ChunkLatency:
 
 def evaluate_loaded_policy(
     policy: nn.Module,
-    env_cfg: OneStepMetaworldEnvConfig,
+    env_cfg: OneStepSimEnvConfig,
     seeds: Sequence[int],
     *,
     preprocessor: Callable | None = None,
     postprocessor: Callable | None = None,
     batch_size: int = 1,
     progress: bool = True,
+    return_trajectories: bool = False,
 ) -> dict[str, Any]:
     """Roll a policy out on `env_cfg`'s task once per seed and summarise the episodes.
 
@@ -98,6 +101,8 @@ def evaluate_loaded_policy(
         batch_size: Episodes run side by side in one vector env; extra slots of the last batch run on
             the following seeds and are discarded.
         progress: Show a tqdm progress bar over episodes.
+        return_trajectories: Also keep each episode's `observation.state` at every step (length + 1
+            rows, the env's units) and executed actions under `per_episode[i]["states"]` / `["actions"]`.
 
     Returns:
         A dict with `n_episodes`, `successes`, `success_rate`, `success_ci95` (Wilson), `mean_episode_length`,
@@ -129,6 +134,7 @@ def evaluate_loaded_policy(
                     preprocessor=preprocessor,
                     postprocessor=postprocessor,
                     seeds=padded,
+                    return_observations=return_trajectories,
                 )
                 # `done` is cumulative: its first True is the episode's last step.
                 lengths = torch.argmax(data["done"].to(torch.int), dim=1) + 1
@@ -142,6 +148,9 @@ def evaluate_loaded_policy(
                             "sum_reward": float(data["reward"][i, :n].sum()),
                         }
                     )
+                    if return_trajectories:
+                        per_episode[-1]["states"] = data["observation"][OBS_STATE][i, : n + 1].tolist()
+                        per_episode[-1]["actions"] = data["action"][i, :n].tolist()
                 bar.update(len(batch_seeds))
                 bar.set_postfix(success=f"{np.mean([e['success'] for e in per_episode]):.2f}")
     finally:
@@ -171,7 +180,7 @@ def _identity(x):
 
 def demo_seeds_of_checkpoint(checkpoint_dir: str | Path, task: str) -> list[int]:
     """Seeds of the `task` demonstrations a checkpoint was trained on, from the dataset its
-    train_config.json points to (empty when that dataset was not written by `generate_metaworld_demos`)."""
+    train_config.json points to (empty when that dataset was not written by `generate_demos`)."""
     train_config = Path(checkpoint_dir) / "train_config.json"
     if not train_config.exists():
         return []
@@ -202,13 +211,14 @@ def evaluate_policy(
     obs_type: str | None = None,
     *,
     num_inference_steps: int | None = None,
-    episode_length: int = METAWORLD_MAX_PATH_LENGTH,
+    episode_length: int | None = None,
     exclude_seeds: Iterable[int] = (),
     device: str | None = None,
     batch_size: int = 1,
     progress: bool = True,
+    return_trajectories: bool = False,
 ) -> dict[str, Any]:
-    """Evaluate a saved LeRobot policy (any type) on a Meta-World task over seeds seed_start, seed_start + 1, ...
+    """Evaluate a saved LeRobot policy (any type) on a benchmark task over seeds seed_start, seed_start + 1, ...
 
     The checkpoint's processors are loaded with `make_pre_post_processors(policy_cfg, pretrained_path=...)`
     and the policy with `make_policy`, as lerobot-eval does. The evaluation seeds must be disjoint from the
@@ -217,16 +227,17 @@ def evaluate_policy(
 
     Args:
         checkpoint_dir: A `pretrained_model` directory (config.json, model.safetensors, processors).
-        task: Meta-World v3 task name.
+        task: Benchmark task name (`tasks.TASK_HELP`).
         n_episodes: Number of episodes, one per seed.
         seed_start: First evaluation seed.
         obs_type: "state" or "pixels_state"; default: "pixels_state" if the policy has camera inputs.
         num_inference_steps: Override of the policy config's `num_inference_steps` (NFE), e.g. 1 or 10.
-        episode_length: Steps before an episode counts as a failure.
+        episode_length: Steps before an episode counts as a failure; default the env's horizon.
         exclude_seeds: More seeds to refuse.
         device: Torch device; default the checkpoint's, or "cpu" when CUDA is unavailable.
         batch_size: Episodes run side by side.
         progress: Show a progress bar.
+        return_trajectories: Keep each episode's states and actions (see `evaluate_loaded_policy`).
 
     Returns:
         `evaluate_loaded_policy`'s summary plus `checkpoint`, `policy_type` and `num_inference_steps`.
@@ -253,11 +264,13 @@ def evaluate_policy(
     cameras = [key.split(".")[-1] for key in policy_cfg.image_features]
     if obs_type is None:
         obs_type = "pixels_state" if cameras else "state"
-    env_kwargs: dict[str, Any] = {"task": task, "obs_type": obs_type, "episode_length": episode_length}
+    env_kwargs: dict[str, Any] = {"obs_type": obs_type}
+    if episode_length is not None:
+        env_kwargs["episode_length"] = episode_length
     if cameras:
         env_kwargs["camera_name"] = ",".join(cameras)
         env_kwargs["image_size"] = int(next(iter(policy_cfg.image_features.values())).shape[-1])
-    env_cfg = OneStepMetaworldEnvConfig(**env_kwargs)
+    env_cfg = get_task(task).env_config(**env_kwargs)
 
     policy = make_policy(cfg=policy_cfg, env_cfg=env_cfg)
     preprocessor, postprocessor = make_pre_post_processors(
@@ -277,10 +290,12 @@ def evaluate_policy(
         postprocessor=postprocessor,
         batch_size=batch_size,
         progress=progress,
+        return_trajectories=return_trajectories,
     )
     return {
         "checkpoint": str(checkpoint_dir),
         "policy_type": policy_cfg.type,
         "num_inference_steps": getattr(policy_cfg, "num_inference_steps", None),
         **result,
+        "task": task,
     }
