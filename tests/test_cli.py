@@ -46,6 +46,19 @@ def test_methods_map_to_lerobot_train_flags_and_nfe():
     )
     assert resolve_method("onestep_flow@4").num_inference_steps == 4
 
+    minus_cfm = resolve_method("-cfm")
+    assert minus_cfm.run == "onestep_flow-cfm" and minus_cfm.num_inference_steps == 1
+    assert [f for f in minus_cfm.train_flags if "use_" in f] == ["--policy.use_cfm=false"]
+
+
+def test_sizes_swap_the_model_flags_and_keep_the_rest():
+    cpu, bench = resolve_method("maniflow"), resolve_method("maniflow", "bench")
+    assert "--policy.dim_model=256" in cpu.train_flags and "--policy.dim_model=128" in bench.train_flags
+    assert [f for f in cpu.train_flags if "dim_model" not in f] == [f for f in bench.train_flags if "dim_model" not in f]
+    assert "--policy.down_dims=[40,80,160]" in resolve_method("diffusion_ddim10", "bench").train_flags
+    with pytest.raises(ValueError, match="size 'huge'"):
+        resolve_method("fm1", "huge")
+
 
 def test_short_runs_scale_the_dtfc_curriculum_and_raise_the_learning_rate():
     flags = short_run_flags(resolve_method("fm1"), 1000)
@@ -54,7 +67,7 @@ def test_short_runs_scale_the_dtfc_curriculum_and_raise_the_learning_rate():
     assert short_run_flags(resolve_method("diffusion_ddim10"), 1000) == ("--policy.scheduler_warmup_steps=50",)
 
 
-@pytest.mark.parametrize("name", ["bogus", "fm", "onestep_flow@x", "fm0"])
+@pytest.mark.parametrize("name", ["bogus", "fm", "onestep_flow@x", "fm0", "-bogus"])
 def test_unknown_methods_are_refused(name):
     with pytest.raises(ValueError, match="ethod"):
         resolve_method(name)

@@ -40,7 +40,8 @@ SHORT_RUN_STEPS = 20_000
 SHORT_RUN_LR = 2e-4
 METHOD_HELP = (
     "onestep_flow (1 NFE), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
-    "consistency target, 1 NFE), +rcaf / +dtfc / +cfm (plain FM plus one switch, 1 NFE), diffusion_ddimN "
+    "consistency target, 1 NFE), +rcaf / +dtfc / +cfm (plain FM plus one switch, 1 NFE), -rcaf / -dtfc / "
+    "-cfm (the full objective less one switch, 1 NFE), diffusion_ddimN "
     "(LeRobot diffusion, N DDIM steps); append @N to evaluate at N NFE instead"
 )
 
@@ -83,6 +84,9 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         run = f"fm{base}"
         flags = (*ONESTEP_FLAGS, *(f for f in PLAIN_FM_FLAGS if switch not in f), f"--policy.{switch}=true")
         nfe = 1
+    elif base.startswith("-") and "+" + base[1:] in ABLATION_SWITCHES:
+        switch = ABLATION_SWITCHES["+" + base[1:]]
+        run, flags, nfe = f"onestep_flow{base}", (*ONESTEP_FLAGS, f"--policy.{switch}=false"), 1
     elif match := re.fullmatch(r"diffusion_ddim(\d+)", base):
         run, flags, nfe = "diffusion_ddim", DIFFUSION_FLAGS, int(match.group(1))
     else:
