@@ -5,7 +5,8 @@ automatically through the discovery module `lerobot_policy_onestep_flow`.
 """
 
 from .configuration_onestep_flow import OneStepFlowConfig
-from .sim import OneStepMetaworldEnvConfig  # registers --env.type=onestep_metaworld (light: no MuJoCo import)
+# Registers --env.type=onestep_metaworld, onestep_so101 and onestep_pointmass (light: no MuJoCo import).
+from .sim import OneStepMetaworldEnvConfig
 
 __version__ = "0.1.0"
 __all__ = ["OneStepFlowConfig", "OneStepMetaworldEnvConfig", "OneStepFlowPolicy", "make_onestep_flow_pre_post_processors", "__version__"]

@@ -20,6 +20,7 @@ from . import losses
 from .configuration_onestep_flow import OneStepFlowConfig, flow_part_size
 from .ditx import DiTX
 from .encoders import ObservationEncoder
+from .pointcloud import OBS_POINT_CLOUD
 
 logger = logging.getLogger(__name__)
 
@@ -202,10 +203,13 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         """Pick the policy's inputs out of `batch` and give each a time axis of n_obs_steps.
 
         Accepts a window (B, n_obs_steps, *shape) or a single frame (B, *shape), which is repeated
-        over the window as at the start of an episode. Non-observation keys (`task`, `action: None`,
-        ...) are ignored. Missing keys, wrong shapes and non-finite values raise a ValueError naming
-        the key; with `reject_unknown`, so does an `observation.*` key the policy was not trained on
-        (at inference that is a robot or env that differs from the training data).
+        over the window as at the start of an episode. LeRobot's batching step adds a batch axis to
+        state vectors and images only, so an unbatched point cloud (num_points, C) is a frame of batch 1.
+        Non-observation keys (`task`, `action: None`, ...) are ignored. Missing keys, wrong shapes
+        (a point cloud with another number of points included), inputs of different batch sizes and
+        non-finite values raise a ValueError naming the key; with `reject_unknown`, so does an
+        `observation.*` key the policy was not trained on (at inference that is a robot or env that
+        differs from the training data).
         """
         if reject_unknown:
             unknown = [
@@ -230,6 +234,8 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             if not isinstance(value, Tensor):
                 raise ValueError(f"Input feature '{key}' must be a tensor; got {type(value).__name__}.")
             shape = tuple(self.config.input_features[key].shape)
+            if key == OBS_POINT_CLOUD and tuple(value.shape) == shape:
+                value = value.unsqueeze(0)
             if value.ndim == len(shape) + 1 and tuple(value.shape[1:]) == shape:
                 value = value.unsqueeze(1).expand(-1, n_obs, *shape)
             elif not (value.ndim == len(shape) + 2 and tuple(value.shape[1:]) == (n_obs, *shape)):
@@ -242,6 +248,9 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             if not torch.compiler.is_compiling() and not torch.isfinite(value).all():
                 raise ValueError(f"Input feature '{key}' contains NaN or inf values.")
             window[key] = value
+        batch_sizes = {key: value.shape[0] for key, value in window.items()}
+        if len(set(batch_sizes.values())) > 1:
+            raise ValueError(f"onestep_flow's input features have different batch sizes: {batch_sizes}.")
         return window
 
     # ========= inference =========
@@ -256,6 +265,13 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         DiTX call. With N steps it takes N Euler steps of span 1/N. A model trained without the
         span-conditioned consistency branch never saw dt > 0, so it is queried at dt = 0.
         """
+        return self.sample_path(window, noise, num_steps)[-1]
+
+    def sample_path(
+        self, window: dict[str, Tensor], noise: Tensor | None = None, num_steps: int | None = None
+    ) -> list[Tensor]:
+        """The states of `sample_chunk`'s integration, in normalised action units: [x_0 (the noise),
+        x_{1/N}, ..., x_1 (the chunk)], N + 1 tensors of shape (B, horizon, action_dim)."""
         model = self._acting_model()
         num_steps = self.config.num_inference_steps if num_steps is None else num_steps
         cond = model.encode(window)
@@ -269,10 +285,12 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             x = noise.to(device=cond.device, dtype=cond.dtype)
         step = 1.0 / num_steps
         dt = torch.full((b,), step if self.config.uses_consistency else 0.0, device=cond.device)
+        path = [x]
         for i in range(num_steps):
             t = torch.full((b,), i * step, device=cond.device)
             x = x + step * model.velocity(x, t, dt, cond)
-        return x
+            path.append(x)
+        return path
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:

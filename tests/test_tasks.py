@@ -17,11 +17,11 @@ def test_metaworld_names_map_to_the_metaworld_env_and_its_expert():
 
 
 def test_two_route_suffix_keeps_the_metaworld_env_and_swaps_the_expert():
-    task = get_task("reach-wall-v3-tworoute")
+    task = get_task("reach-wall-v3-multiroute")
     assert (task.env_task, task.expert_module, task.expert_class) == (
         "reach-wall-v3",
         "wall_expert",
-        "TwoRouteWallExpert",
+        "MultiRouteWallExpert",
     )
     assert task.env_config().task == "reach-wall-v3"
 
@@ -36,7 +36,7 @@ def test_metaworld_expert_acts_on_the_env():
     env.close()
 
 
-@pytest.mark.parametrize("name", ["bogus", "push", "push-v2", "-tworoute", "so101"])
+@pytest.mark.parametrize("name", ["bogus", "push", "push-v2", "-multiroute", "so101"])
 def test_unknown_task_names_are_refused_with_the_accepted_forms(name):
     with pytest.raises(ValueError, match=f"Unknown benchmark task '{name}'.*{SO101_TASK}.*{POINTMASS_TASK}"):
         get_task(name)

@@ -1,14 +1,18 @@
 """Simulated benchmark: Meta-World v3 envs for LeRobot, scripted demonstrations, evaluation, benchmarks.
 
-Importing this package registers the env type `onestep_metaworld` with LeRobot (and its gymnasium id) at
-the cost of a dataclass definition; Meta-World, MuJoCo and the training/evaluation code are imported only
+Importing this package registers the env types `onestep_metaworld`, `onestep_so101` and
+`onestep_pointmass` with LeRobot (and their gymnasium ids) at the cost of three dataclass definitions; Meta-World, MuJoCo and the training/evaluation code are imported only
 when one of the names below is first used.
 """
 
 from .configs import OneStepMetaworldEnvConfig
+from .pointmass_config import OneStepPointMassEnvConfig
+from .so101_config import OneStepSO101EnvConfig
 
 __all__ = [
     "OneStepMetaworldEnvConfig",
+    "OneStepPointMassEnvConfig",
+    "OneStepSO101EnvConfig",
     "MetaWorldEnv",
     "ScriptedExpert",
     "generate_demos",

@@ -76,7 +76,7 @@ def generate_demos(
     Seeds seed_start, seed_start + 1, ... are tried in order; an episode is kept only if the expert
     succeeds (the env's own flag, e.g. Meta-World's `info["success"]`) within `max_steps`, and it is cut `steps_after_success`
     steps after the first success. Failed seeds are skipped until `n_episodes` episodes succeeded. Each
-    frame holds the observation at step t and the expert's action at t, clipped to [-1, 1]. The seeds
+    frame holds the observation at step t and the expert's action at t (in the env's action units). The seeds
     kept (one per episode, in episode order) and the seeds that failed go to `meta/onestep_demos.json`
     (see `read_demo_info`), so evaluation can refuse to reuse them; so does each episode's route when the
     expert picks one (`expert.route`, the multimodal tasks).

@@ -174,6 +174,21 @@ def evaluate_loaded_policy(
     }
 
 
+def multimodal_summary(spec, per_episode: list[dict[str, Any]], fps: float) -> dict[str, Any]:
+    """Mode commitment (fraction of episodes on one of the expert's routes rather than a blend), the count
+    of each route, and the mean jerk of executed trajectories; each episode gets its `route` and `jerk`."""
+    from .pointmass_env import mode_commitment
+
+    for episode in per_episode:
+        episode.update(spec.episode_metrics(episode["states"], fps))
+    labels = [e["route"] for e in per_episode]
+    return {
+        "mode_commitment": float(mode_commitment(labels)),
+        "route_counts": {label: labels.count(label) for label in sorted(set(labels))},
+        "mean_jerk": float(np.mean([e["jerk"] for e in per_episode])),
+    }
+
+
 def _identity(x):
     return x
 
@@ -270,7 +285,8 @@ def evaluate_policy(
     if cameras:
         env_kwargs["camera_name"] = ",".join(cameras)
         env_kwargs["image_size"] = int(next(iter(policy_cfg.image_features.values())).shape[-1])
-    env_cfg = get_task(task).env_config(**env_kwargs)
+    spec = get_task(task)
+    env_cfg = spec.env_config(**env_kwargs)
 
     policy = make_policy(cfg=policy_cfg, env_cfg=env_cfg)
     preprocessor, postprocessor = make_pre_post_processors(
@@ -290,8 +306,13 @@ def evaluate_policy(
         postprocessor=postprocessor,
         batch_size=batch_size,
         progress=progress,
-        return_trajectories=return_trajectories,
+        return_trajectories=return_trajectories or spec.multimodal,
     )
+    if spec.multimodal:
+        result.update(multimodal_summary(spec, result["per_episode"], env_cfg.fps))
+        if not return_trajectories:
+            for episode in result["per_episode"]:
+                del episode["actions"]
     return {
         "checkpoint": str(checkpoint_dir),
         "policy_type": policy_cfg.type,

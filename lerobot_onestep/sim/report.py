@@ -8,11 +8,20 @@ from pathlib import Path
 from typing import Any
 
 TABLE_COLUMNS = ("task", "method", "NFE", "success", "95% CI", "mean length", "chunk latency (ms)")
+# Added when any row was scored for mode commitment (the multimodal tasks).
+MULTIMODAL_COLUMNS = ("mode commitment", "routes", "mean jerk")
 
 
-def table_row(row: dict[str, Any]) -> list[str]:
+def table_row(row: dict[str, Any], multimodal: bool = False) -> list[str]:
     """One evaluation summary (with `method` added) as table cells."""
     low, high = row["success_ci95"]
+    extra = []
+    if multimodal:
+        if "mode_commitment" in row:
+            routes = ", ".join(f"{k} {v}" for k, v in row["route_counts"].items())
+            extra = [f"{row['mode_commitment']:.2f}", routes, f"{row['mean_jerk']:.3g}"]
+        else:
+            extra = ["-", "-", "-"]
     return [
         row["task"],
         row["method"],
@@ -21,13 +30,17 @@ def table_row(row: dict[str, Any]) -> list[str]:
         f"[{low:.2f}, {high:.2f}]",
         f"{row['mean_episode_length']:.1f}",
         f"{row['median_chunk_latency_ms']:.1f}",
+        *extra,
     ]
 
 
 def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
-    """A GitHub-markdown table of evaluation summaries."""
-    cells = [list(TABLE_COLUMNS), *(table_row(r) for r in rows)]
-    widths = [max(len(line[i]) for line in cells) for i in range(len(TABLE_COLUMNS))]
+    """A GitHub-markdown table of evaluation summaries (with mode commitment, routes and jerk columns
+    when any row has them)."""
+    multimodal = any("mode_commitment" in r for r in rows)
+    header = [*TABLE_COLUMNS, *(MULTIMODAL_COLUMNS if multimodal else ())]
+    cells = [header, *(table_row(r, multimodal) for r in rows)]
+    widths = [max(len(line[i]) for line in cells) for i in range(len(header))]
 
     def fmt(line: list[str]) -> str:
         return "| " + " | ".join(cell.ljust(w) for cell, w in zip(line, widths, strict=True)) + " |"
