@@ -6,12 +6,15 @@ import math
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
-from lerobot.configs.types import FeatureType
+from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+from .pointcloud import OBS_POINT_CLOUD, POINT_CLOUD_CHANNELS
+
 CONSISTENCY_TARGETS = ("rcaf", "maniflow")
+POINT_CLOUD_ENCODERS = ("dp3",)
 NONFINITE_ACTION_MODES = ("raise", "hold")
 
 
@@ -25,9 +28,13 @@ class OneStepFlowConfig(PreTrainedConfig):
     on a CPU at batch 64; for CPU work use the named preset `OneStepFlowConfig.cpu_preset()` or the
     flags `--policy.n_layers=4 --policy.dim_model=256 --policy.n_heads=4`.
 
-    Inputs are any of `observation.state` (STATE), `observation.environment_state` (ENV) and camera
-    features (VISUAL, all of one shape); the output is `action`. Each input yields one conditioning
-    token per observation step; cameras go through a ResNet-18 first.
+    Inputs are any of `observation.state` (STATE), `observation.environment_state` (ENV), camera
+    features (VISUAL, all of one shape) and a point cloud `observation.point_cloud`; the output is
+    `action`. Each input yields one conditioning token per observation step; cameras go through a
+    ResNet-18 first, the point cloud through DP3's point encoder. LeRobot has no point-cloud feature
+    type, so a dataset's point cloud arrives as a STATE feature of shape (num_points, 3) or
+    (num_points, 6); it is recognised by its key, is not the robot state, and is never normalised by
+    the processors (per-element statistics over the index of an unordered point set mean nothing).
 
     Flow convention (paper Eq. 2): x_t = (1 - t) x0 + t x1 with t = 0 pure noise, t = 1 data; the network
     predicts a velocity v(x_t, t, dt, c), where the span dt = 0 asks for the instantaneous velocity and
@@ -51,6 +58,22 @@ class OneStepFlowConfig(PreTrainedConfig):
         use_separate_rgb_encoder_per_camera: One backbone per camera instead of one shared backbone.
         crop_shape: (height, width) crop applied to images before the backbone; None disables it.
         crop_is_random: Random crop in training (always a centre crop in evaluation).
+        point_cloud_encoder: Encoder of `observation.point_cloud`: "dp3", 3D Diffusion Policy's (Ze et al.
+            2024) per-point MLP + max-pool + projection, the encoder the paper's 3D setting follows.
+        point_cloud_num_points: Points per cloud; the feature's shape must be (point_cloud_num_points, 3)
+            or (point_cloud_num_points, 6), and a batch with another count is rejected. DP3 uses 512 on
+            its simulated benchmarks.
+        use_point_cloud_color: Feed the rgb channels (in [0, 1]) of a (num_points, 6) cloud to the encoder;
+            off, only xyz is used (DP3's default, and the only choice for a (num_points, 3) cloud).
+        point_cloud_hidden_dims: Widths of the per-point MLP's layers (each Linear + LayerNorm + ReLU)
+            before the max-pool; DP3: (64, 128, 256).
+        point_cloud_center: World-frame point c (metres) subtracted from every xyz before the encoder.
+            Clouds are stored in world coordinates, cropped to a workspace box, and not normalised by
+            the processors; the encoder sees (xyz - point_cloud_center) / point_cloud_scale. The default
+            (0, 0, 0) with scale 1 feeds raw cropped coordinates, as DP3 does; the Meta-World box of
+            `lerobot_onestep.sim.pointcloud_camera` maps to about [-1, 1] with centre (0, 0.6375, 0.2525)
+            and scale 0.5.
+        point_cloud_scale: Length s (metres) that xyz is divided by after centring (see above); > 0.
         dim_model: Width of the DiTX transformer. Paper: 768.
         n_layers: Number of DiTX blocks. Paper: 12.
         n_heads: Attention heads per block; must divide `dim_model`. Paper: 8.
@@ -121,6 +144,14 @@ class OneStepFlowConfig(PreTrainedConfig):
     use_separate_rgb_encoder_per_camera: bool = False
     crop_shape: tuple[int, int] | None = None
     crop_is_random: bool = True
+
+    # Point-cloud encoder (DP3).
+    point_cloud_encoder: str = "dp3"
+    point_cloud_num_points: int = 512
+    use_point_cloud_color: bool = False
+    point_cloud_hidden_dims: tuple[int, ...] = (64, 128, 256)
+    point_cloud_center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    point_cloud_scale: float = 1.0
 
     # DiTX backbone.
     dim_model: int = 768
@@ -225,6 +256,30 @@ class OneStepFlowConfig(PreTrainedConfig):
                 len(self.crop_shape) == 2 and all(is_int(d) and d > 0 for d in self.crop_shape),
                 "None or a pair of positive integers (height, width)",
             )
+        check("point_cloud_encoder", self.point_cloud_encoder in POINT_CLOUD_ENCODERS, f"one of {POINT_CLOUD_ENCODERS}")
+        check(
+            "point_cloud_num_points",
+            is_int(self.point_cloud_num_points) and self.point_cloud_num_points >= 1,
+            "an integer >= 1",
+        )
+        check("use_point_cloud_color", isinstance(self.use_point_cloud_color, bool), "True or False")
+        check(
+            "point_cloud_hidden_dims",
+            isinstance(self.point_cloud_hidden_dims, (tuple, list))
+            and len(self.point_cloud_hidden_dims) >= 1
+            and all(is_int(d) and d >= 1 for d in self.point_cloud_hidden_dims),
+            "a non-empty sequence of positive integers such as (64, 128, 256)",
+        )
+        self.point_cloud_hidden_dims = tuple(self.point_cloud_hidden_dims)
+        check(
+            "point_cloud_center",
+            isinstance(self.point_cloud_center, (tuple, list))
+            and len(self.point_cloud_center) == 3
+            and all(is_real(c) for c in self.point_cloud_center),
+            "three finite numbers (x, y, z) in metres",
+        )
+        self.point_cloud_center = tuple(float(c) for c in self.point_cloud_center)
+        check("point_cloud_scale", is_real(self.point_cloud_scale) and self.point_cloud_scale > 0, "a number > 0")
         check("dim_model", is_int(self.dim_model) and self.dim_model >= 1, "an integer >= 1")
         check("n_layers", is_int(self.n_layers) and self.n_layers >= 1, "an integer >= 1")
         check(
@@ -307,6 +362,11 @@ class OneStepFlowConfig(PreTrainedConfig):
             decay_lr=self.scheduler_decay_lr,
         )
 
+    @property
+    def point_cloud_feature(self) -> PolicyFeature | None:
+        """The `observation.point_cloud` input feature, if any (LeRobot types it as STATE)."""
+        return (self.input_features or {}).get(OBS_POINT_CLOUD)
+
     def validate_features(self) -> None:
         """Check the input/output features LeRobot filled in from the dataset or environment."""
         if self.action_feature is None:
@@ -316,14 +376,42 @@ class OneStepFlowConfig(PreTrainedConfig):
             )
         if len(self.action_feature.shape) != 1:
             raise ValueError(f"'{ACTION}' must be a flat vector; got shape {tuple(self.action_feature.shape)}.")
-        if self.robot_state_feature is None and self.env_state_feature is None and not self.image_features:
+        if (
+            self.robot_state_feature is None
+            and self.env_state_feature is None
+            and not self.image_features
+            and self.point_cloud_feature is None
+        ):
             raise ValueError(
-                f"onestep_flow needs at least one of '{OBS_STATE}', '{OBS_ENV_STATE}' or a camera among its "
-                f"input features; got {list((self.input_features or {}).keys())}."
+                f"onestep_flow needs at least one of '{OBS_STATE}', '{OBS_ENV_STATE}', a camera or "
+                f"'{OBS_POINT_CLOUD}' among its input features; got {list((self.input_features or {}).keys())}."
             )
         for key, ft in (self.input_features or {}).items():
-            if ft.type in (FeatureType.STATE, FeatureType.ENV) and len(ft.shape) != 1:
+            if key != OBS_POINT_CLOUD and ft.type in (FeatureType.STATE, FeatureType.ENV) and len(ft.shape) != 1:
                 raise ValueError(f"'{key}' must be a flat vector; got shape {tuple(ft.shape)}.")
+        cloud = self.point_cloud_feature
+        if cloud is not None:
+            shape = tuple(cloud.shape)
+            if cloud.type is not FeatureType.STATE:
+                raise ValueError(
+                    f"'{OBS_POINT_CLOUD}' must be a STATE feature (how LeRobot types a float array that is not "
+                    f"an image); got {cloud.type}."
+                )
+            if len(shape) != 2 or shape[1] not in POINT_CLOUD_CHANNELS:
+                raise ValueError(
+                    f"'{OBS_POINT_CLOUD}' must have shape (num_points, 3) (xyz) or (num_points, 6) (xyz + rgb); "
+                    f"got {shape}."
+                )
+            if shape[0] != self.point_cloud_num_points:
+                raise ValueError(
+                    f"'{OBS_POINT_CLOUD}' has {shape[0]} points (shape {shape}) but OneStepFlowConfig."
+                    f"point_cloud_num_points={self.point_cloud_num_points}; set the field to the data's count."
+                )
+            if self.use_point_cloud_color and shape[1] != 6:
+                raise ValueError(
+                    f"OneStepFlowConfig.use_point_cloud_color=True needs a (num_points, 6) '{OBS_POINT_CLOUD}' "
+                    f"(xyz + rgb); got shape {shape}."
+                )
         images = self.image_features
         if images:
             first_key, first = next(iter(images.items()))

@@ -1,8 +1,9 @@
 """Observation encoders: turn a window of observations into DiTX conditioning tokens.
 
 Each observation step contributes one token per state vector (`observation.state`,
-`observation.environment_state`) and one per camera (a ResNet-18 feature, globally pooled). Tokens get
-a learned embedding that tells the transformer which feature and which step they come from.
+`observation.environment_state`), one per camera (a ResNet-18 feature, globally pooled) and one for the
+point cloud (`observation.point_cloud`, DP3's max-pooled point feature). Tokens get a learned embedding
+that tells the transformer which feature and which step they come from.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from torchvision.transforms import CenterCrop, RandomCrop
 from lerobot.configs.types import FeatureType
 
 from .configuration_onestep_flow import OneStepFlowConfig
+from .pointcloud import OBS_POINT_CLOUD
 
 
 def replace_batchnorm_with_groupnorm(module: nn.Module, channels_per_group: int = 16) -> nn.Module:
@@ -55,6 +57,46 @@ class ResNetImageEncoder(nn.Module):
         return self.project(features)
 
 
+class DP3Encoder(nn.Module):
+    """3D Diffusion Policy's point encoder (Ze et al. 2024): one token for an unordered point cloud.
+
+    Each point p (xyz, optionally + rgb) is normalised as ((xyz - c) / s, rgb) with the fixed centre c
+    and scale s of the config, mapped by a shared per-point MLP of Linear + LayerNorm + ReLU layers, and
+    the cloud is max-pooled over its points before a Linear + LayerNorm projection:
+        token = LN(W max_i MLP(p_i) + b)
+    The max over points makes the token invariant to the order of the points (and to repeated points).
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_dim: int,
+        hidden_dims: tuple[int, ...] = (64, 128, 256),
+        center: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        scale: float = 1.0,
+    ):
+        super().__init__()
+        if in_channels not in (3, 6):
+            raise ValueError(f"DP3Encoder in_channels={in_channels!r} is invalid: expected 3 (xyz) or 6 (xyz + rgb).")
+        self.in_channels = in_channels
+        layers: list[nn.Module] = []
+        width = in_channels
+        for hidden in hidden_dims:
+            layers += [nn.Linear(width, hidden), nn.LayerNorm(hidden), nn.ReLU()]
+            width = hidden
+        self.point_mlp = nn.Sequential(*layers)
+        self.project = nn.Sequential(nn.Linear(width, out_dim), nn.LayerNorm(out_dim))
+        # Fixed by the config (not learned, not saved): the checkpoint's config.json carries them.
+        self.register_buffer("center", torch.tensor(center, dtype=torch.float32), persistent=False)
+        self.scale = float(scale)
+
+    def forward(self, points: Tensor) -> Tensor:
+        """(N, num_points, C >= in_channels) clouds -> (N, out_dim) tokens; extra channels are ignored."""
+        xyz = (points[..., :3] - self.center.to(points.dtype)) / self.scale
+        features = xyz if self.in_channels == 3 else torch.cat([xyz, points[..., 3:6]], dim=-1)
+        return self.project(self.point_mlp(features).amax(dim=-2))
+
+
 class ObservationEncoder(nn.Module):
     """Encode a window of n_obs_steps observations into (B, n_obs_steps * n_features, dim_model) tokens."""
 
@@ -65,24 +107,35 @@ class ObservationEncoder(nn.Module):
         self.vector_keys: list[str] = []
         self.vector_proj = nn.ModuleDict()
         for key, ft in (config.input_features or {}).items():
-            if ft.type in (FeatureType.STATE, FeatureType.ENV):
+            if key != OBS_POINT_CLOUD and ft.type in (FeatureType.STATE, FeatureType.ENV):
                 self.vector_keys.append(key)
                 self.vector_proj[_module_key(key)] = nn.Linear(ft.shape[0], d)
         self.image_keys = list(config.image_features)
         if self.image_keys:
             n_encoders = len(self.image_keys) if config.use_separate_rgb_encoder_per_camera else 1
             self.image_encoders = nn.ModuleList(ResNetImageEncoder(config) for _ in range(n_encoders))
-        n_tokens = config.n_obs_steps * (len(self.vector_keys) + len(self.image_keys))
+        self.point_cloud_keys = [OBS_POINT_CLOUD] if config.point_cloud_feature is not None else []
+        if self.point_cloud_keys:
+            # config.point_cloud_encoder == "dp3", the only choice so far (checked by the config).
+            self.point_cloud_encoder = DP3Encoder(
+                in_channels=6 if config.use_point_cloud_color else 3,
+                out_dim=d,
+                hidden_dims=config.point_cloud_hidden_dims,
+                center=config.point_cloud_center,
+                scale=config.point_cloud_scale,
+            )
+        n_tokens = config.n_obs_steps * len(self.input_keys)
         self.token_embed = nn.Parameter(torch.zeros(1, n_tokens, d))
         nn.init.normal_(self.token_embed, std=0.02)
         self.norm = nn.LayerNorm(d)
 
     @property
     def input_keys(self) -> list[str]:
-        return self.vector_keys + self.image_keys
+        return self.vector_keys + self.image_keys + self.point_cloud_keys
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
-        """Expects each input key with a time axis: vectors (B, T, F), images (B, T, 3, H, W)."""
+        """Expects each input key with a time axis: vectors (B, T, F), images (B, T, 3, H, W), point
+        clouds (B, T, num_points, 3 or 6)."""
         per_feature: list[Tensor] = []  # each (B, T, d)
         for key in self.vector_keys:
             per_feature.append(self.vector_proj[_module_key(key)](batch[key]))
@@ -91,6 +144,10 @@ class ObservationEncoder(nn.Module):
             b, t = images.shape[:2]
             encoder = self.image_encoders[i if len(self.image_encoders) > 1 else 0]
             per_feature.append(encoder(images.flatten(0, 1)).view(b, t, -1))
+        for key in self.point_cloud_keys:
+            clouds = batch[key]
+            b, t = clouds.shape[:2]
+            per_feature.append(self.point_cloud_encoder(clouds.flatten(0, 1)).view(b, t, -1))
         tokens = torch.stack(per_feature, dim=2).flatten(1, 2)  # (B, T * n_features, d), step-major
         return self.norm(tokens + self.token_embed)
 

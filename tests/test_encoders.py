@@ -1,14 +1,15 @@
-"""Observation encoder: one token per feature per observation step, ResNet-18 with GroupNorm."""
+"""Observation encoder: one token per feature per observation step, ResNet-18 with GroupNorm, DP3 for clouds."""
 
 from __future__ import annotations
 
 import torch
 from torch import nn
 
+from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_onestep import OneStepFlowConfig
-from lerobot_onestep.encoders import ObservationEncoder
+from lerobot_onestep.encoders import DP3Encoder, ObservationEncoder
 
-from conftest import IMAGE_SHAPE, TINY_MODEL, make_batch
+from conftest import ACTION_DIM, IMAGE_SHAPE, STATE_DIM, TINY_MODEL, make_batch
 
 
 def test_token_count_and_width(features):
@@ -56,3 +57,70 @@ def test_tokens_depend_on_step_and_feature(features):
     tokens = enc(batch)
     # identical observations at two steps still get distinct tokens (learned step embedding)
     assert not torch.allclose(tokens[0, 0], tokens[0, 2])
+
+
+# ========= point clouds (DP3) =========
+
+
+def point_cloud_features(num_points: int = 64, channels: int = 3) -> dict:
+    return {
+        "input_features": {
+            "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+            "observation.point_cloud": PolicyFeature(FeatureType.STATE, (num_points, channels)),
+        },
+        "output_features": {"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+    }
+
+
+def test_dp3_encoder_layers_and_shapes():
+    enc = DP3Encoder(in_channels=3, out_dim=32)
+    linears = [m for m in enc.point_mlp if isinstance(m, nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linears] == [(3, 64), (64, 128), (128, 256)]
+    assert [type(m) for m in enc.point_mlp[:3]] == [nn.Linear, nn.LayerNorm, nn.ReLU]
+    assert [type(m) for m in enc.project] == [nn.Linear, nn.LayerNorm]
+    assert enc(torch.randn(5, 100, 3)).shape == (5, 32)
+
+
+def test_dp3_token_is_invariant_to_point_order_and_repeats():
+    torch.manual_seed(0)
+    enc = DP3Encoder(in_channels=6, out_dim=16)
+    cloud = torch.rand(2, 50, 6)
+    shuffled = cloud[:, torch.randperm(50)]
+    repeated = torch.cat([cloud, cloud[:, :7]], dim=1)  # FPS pads a small cloud this way
+    torch.testing.assert_close(enc(shuffled), enc(cloud))
+    torch.testing.assert_close(enc(repeated), enc(cloud))
+    assert not torch.allclose(enc(cloud[:, :25]), enc(cloud))  # but it does depend on the points
+
+
+def test_dp3_centres_and_scales_xyz_only():
+    torch.manual_seed(0)
+    plain = DP3Encoder(in_channels=6, out_dim=16)
+    centred = DP3Encoder(in_channels=6, out_dim=16, center=(0.1, 0.6, 0.2), scale=0.5)
+    centred.load_state_dict(plain.state_dict())  # center/scale are config, not weights
+    cloud = torch.rand(3, 40, 6)
+    expected_input = cloud.clone()
+    expected_input[..., :3] = (cloud[..., :3] - torch.tensor([0.1, 0.6, 0.2])) / 0.5
+    torch.testing.assert_close(centred(cloud), plain(expected_input))
+
+
+def test_observation_encoder_adds_one_point_cloud_token_per_step():
+    cfg = OneStepFlowConfig(**point_cloud_features(), point_cloud_num_points=64, **TINY_MODEL)
+    enc = ObservationEncoder(cfg)
+    assert enc.vector_keys == ["observation.state"]  # the cloud is not a state vector
+    assert enc.input_keys == ["observation.state", "observation.point_cloud"]
+    batch = {"observation.state": torch.randn(3, 2, STATE_DIM), "observation.point_cloud": torch.rand(3, 2, 64, 3)}
+    assert enc(batch).shape == (3, 4, TINY_MODEL["dim_model"])  # 2 steps x (state + cloud)
+
+
+def test_colour_channels_are_used_only_when_asked():
+    batch = {"observation.state": torch.zeros(1, 2, STATE_DIM), "observation.point_cloud": torch.rand(1, 2, 64, 6)}
+    recoloured = {**batch, "observation.point_cloud": batch["observation.point_cloud"].clone()}
+    recoloured["observation.point_cloud"][..., 3:] = torch.rand(1, 2, 64, 3)
+    for use_color in (False, True):
+        torch.manual_seed(0)
+        cfg = OneStepFlowConfig(
+            **point_cloud_features(channels=6), point_cloud_num_points=64, use_point_cloud_color=use_color, **TINY_MODEL
+        )
+        enc = ObservationEncoder(cfg).eval()
+        assert enc.point_cloud_encoder.point_mlp[0].in_features == (6 if use_color else 3)
+        assert torch.allclose(enc(batch), enc(recoloured)) is not use_color
