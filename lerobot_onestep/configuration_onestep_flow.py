@@ -70,9 +70,8 @@ class OneStepFlowConfig(PreTrainedConfig):
         point_cloud_center: World-frame point c (metres) subtracted from every xyz before the encoder.
             Clouds are stored in world coordinates, cropped to a workspace box, and not normalised by
             the processors; the encoder sees (xyz - point_cloud_center) / point_cloud_scale. The default
-            (0, 0, 0) with scale 1 feeds raw cropped coordinates, as DP3 does; the Meta-World box of
-            `lerobot_onestep.sim.pointcloud_camera` maps to about [-1, 1] with centre (0, 0.6375, 0.2525)
-            and scale 0.5.
+            (0, 0, 0) with scale 1 feeds raw cropped coordinates, as DP3 does; centre (0, 0.6375, 0.2525)
+            and scale 0.5 map the Meta-World box of `lerobot_onestep.sim.pointcloud_camera` into [-1, 1].
         point_cloud_scale: Length s (metres) that xyz is divided by after centring (see above); > 0.
         dim_model: Width of the DiTX transformer. Paper: 768.
         n_layers: Number of DiTX blocks. Paper: 12.

@@ -96,6 +96,14 @@ def test_delta_indices():
         ("crop_shape", (0, 10)),
         ("on_nonfinite_action", "ignore"),
         ("optimizer_lr", float("nan")),
+        ("point_cloud_encoder", "pointnet"),
+        ("point_cloud_num_points", 0),
+        ("use_point_cloud_color", "yes"),
+        ("point_cloud_hidden_dims", ()),
+        ("point_cloud_hidden_dims", (64, 0)),
+        ("point_cloud_center", (0.0, 0.5)),
+        ("point_cloud_center", (0.0, float("inf"), 0.0)),
+        ("point_cloud_scale", 0.0),
     ],
 )
 def test_invalid_values_name_field_and_value(field, value):
@@ -147,3 +155,50 @@ def test_plugin_discovery_registers_the_benchmark_env_type():
         "print('onestep_metaworld' in EnvConfig.get_known_choices())\n"
     )
     assert last_line_of_fresh_interpreter(code) == "True"
+
+
+def point_cloud_config(shape=(512, 3), feature_type=FeatureType.STATE, **overrides) -> OneStepFlowConfig:
+    return OneStepFlowConfig(
+        input_features={"observation.point_cloud": PolicyFeature(feature_type, shape)},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (3,))},
+        **overrides,
+    )
+
+
+def test_point_cloud_defaults_are_dp3s():
+    cfg = OneStepFlowConfig()
+    assert (cfg.point_cloud_encoder, cfg.point_cloud_num_points, cfg.use_point_cloud_color) == ("dp3", 512, False)
+    assert cfg.point_cloud_hidden_dims == (64, 128, 256)
+    assert (cfg.point_cloud_center, cfg.point_cloud_scale) == ((0.0, 0.0, 0.0), 1.0)
+
+
+def test_a_point_cloud_is_a_valid_input_on_its_own_and_not_the_robot_state():
+    for shape in ((512, 3), (512, 6)):
+        cfg = point_cloud_config(shape)
+        cfg.validate_features()
+        assert cfg.point_cloud_feature.shape == shape
+        assert cfg.robot_state_feature is None
+    # next to the robot state, the state stays the flat vector
+    cfg = point_cloud_config(point_cloud_num_points=64, shape=(64, 3))
+    cfg.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (4,))
+    cfg.validate_features()
+    assert cfg.robot_state_feature.shape == (4,)
+
+
+@pytest.mark.parametrize(
+    "shape, overrides, message",
+    [
+        ((512, 4), {}, r"must have shape \(num_points, 3\) .* got \(512, 4\)"),
+        ((512,), {}, r"must have shape \(num_points, 3\)"),
+        ((256, 3), {}, r"has 256 points .*\.point_cloud_num_points=512"),
+        ((512, 3), {"use_point_cloud_color": True}, r"use_point_cloud_color=True needs a \(num_points, 6\)"),
+    ],
+)
+def test_validate_features_rejects_bad_point_clouds(shape, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        point_cloud_config(shape, **overrides).validate_features()
+
+
+def test_validate_features_rejects_a_point_cloud_typed_as_environment_state():
+    with pytest.raises(ValueError, match="must be a STATE feature"):
+        point_cloud_config((512, 3), feature_type=FeatureType.ENV).validate_features()

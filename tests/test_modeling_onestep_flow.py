@@ -7,6 +7,7 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file
 
+from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_onestep import OneStepFlowConfig
 from lerobot_onestep import losses
 from lerobot_onestep.modeling_onestep_flow import OneStepFlowPolicy
@@ -428,3 +429,87 @@ def test_wrong_image_size_or_channels_raise(features):
         frame["observation.images.top"] = torch.rand(*shape)
         with pytest.raises(ValueError, match="'observation.images.top' has shape"):
             policy.select_action(frame)
+
+
+# ========= point-cloud input (DP3) =========
+
+NUM_POINTS = 48
+
+
+@pytest.fixture
+def cloud_features():
+    return {
+        "input_features": {
+            "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+            "observation.point_cloud": PolicyFeature(FeatureType.STATE, (NUM_POINTS, 3)),
+        },
+        "output_features": {"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+    }
+
+
+def make_cloud_policy(cloud_features, **overrides) -> OneStepFlowPolicy:
+    return make_policy(cloud_features, point_cloud_num_points=NUM_POINTS, point_cloud_hidden_dims=(16, 32), **overrides)
+
+
+def cloud_batch(batch_size: int = 8, seed: int = 0) -> dict:
+    batch = make_batch(batch_size=batch_size, with_image=False, seed=seed)
+    g = torch.Generator().manual_seed(seed)
+    batch["observation.point_cloud"] = torch.rand(batch_size, 2, NUM_POINTS, 3, generator=g)
+    return batch
+
+
+def test_forward_and_select_action_with_a_point_cloud(cloud_features):
+    policy = make_cloud_policy(cloud_features)
+    randomise_heads(policy)  # zero-initialised heads pass no gradient to the conditioning
+    loss, info = policy.forward(cloud_batch())
+    assert torch.isfinite(loss) and "loss_rcaf" in info
+    loss.backward()
+    grad = policy.model.encoder.point_cloud_encoder.point_mlp[0].weight.grad
+    assert grad is not None and grad.abs().sum() > 0
+    policy.eval()
+    frame = {"observation.state": torch.randn(2, STATE_DIM), "observation.point_cloud": torch.rand(2, NUM_POINTS, 3)}
+    assert policy.select_action(frame).shape == (2, ACTION_DIM)
+    # an unbatched cloud (LeRobot's batching step leaves it so) next to a batched state is batch 1
+    policy.reset()
+    frame = {"observation.state": torch.randn(1, STATE_DIM), "observation.point_cloud": torch.rand(NUM_POINTS, 3)}
+    assert policy.select_action(frame).shape == (1, ACTION_DIM)
+
+
+def test_point_cloud_actions_do_not_depend_on_point_order(cloud_features):
+    policy = make_cloud_policy(cloud_features).eval()
+    randomise_heads(policy)
+    frame = {"observation.state": torch.randn(1, STATE_DIM), "observation.point_cloud": torch.rand(1, NUM_POINTS, 3)}
+    shuffled = {**frame, "observation.point_cloud": frame["observation.point_cloud"][:, torch.randperm(NUM_POINTS)]}
+    noise = torch.randn(1, policy.config.horizon, ACTION_DIM)
+    torch.testing.assert_close(
+        policy.predict_action_chunk(shuffled, noise=noise), policy.predict_action_chunk(frame, noise=noise)
+    )
+
+
+def test_wrong_point_count_nan_and_batch_mismatch_raise(cloud_features):
+    policy = make_cloud_policy(cloud_features).eval()
+    frame = {"observation.state": torch.randn(1, STATE_DIM), "observation.point_cloud": torch.rand(1, 100, 3)}
+    expected = rf"'observation.point_cloud' has shape \(1, 100, 3\); expected .*{NUM_POINTS}, 3"
+    with pytest.raises(ValueError, match=expected):
+        policy.select_action(frame)
+    batch = cloud_batch()
+    batch["observation.point_cloud"][3, 1, 7, 2] = float("nan")
+    with pytest.raises(ValueError, match="'observation.point_cloud' contains NaN"):
+        policy.forward(batch)
+    frame = {"observation.state": torch.randn(3, STATE_DIM), "observation.point_cloud": torch.rand(NUM_POINTS, 3)}
+    with pytest.raises(ValueError, match="different batch sizes"):
+        policy.select_action(frame)
+
+
+def test_point_cloud_policy_save_load_roundtrip(cloud_features, tmp_path):
+    policy = make_cloud_policy(cloud_features, point_cloud_center=(0.0, 0.6, 0.25), point_cloud_scale=0.5).eval()
+    randomise_heads(policy)
+    policy.save_pretrained(tmp_path)
+    loaded = OneStepFlowPolicy.from_pretrained(tmp_path).eval()
+    assert loaded.config.point_cloud_hidden_dims == (16, 32)
+    assert loaded.config.point_cloud_center == (0.0, 0.6, 0.25) and loaded.config.point_cloud_scale == 0.5
+    frame = {"observation.state": torch.randn(1, STATE_DIM), "observation.point_cloud": torch.rand(1, NUM_POINTS, 3)}
+    noise = torch.randn(1, policy.config.horizon, ACTION_DIM)
+    torch.testing.assert_close(
+        loaded.predict_action_chunk(frame, noise=noise), policy.predict_action_chunk(frame, noise=noise), rtol=0, atol=0
+    )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot_onestep import OneStepFlowConfig
 
@@ -48,3 +49,33 @@ def test_missing_statistics_raise(state_features):
     cfg = OneStepFlowConfig(**state_features, **TINY_MODEL)
     with pytest.raises(ValueError, match="needs dataset statistics"):
         make_pre_post_processors(cfg, dataset_stats=None)
+
+
+def test_point_cloud_passes_through_unnormalised_also_after_reload(tmp_path):
+    from lerobot.processor import PolicyProcessorPipeline
+
+    features = {
+        "input_features": {
+            "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+            "observation.point_cloud": PolicyFeature(FeatureType.STATE, (16, 3)),
+        },
+        "output_features": {"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+    }
+    cfg = OneStepFlowConfig(**features, point_cloud_num_points=16, **TINY_MODEL)
+    # per-element statistics of the cloud (what LeRobot computes) would change it if they were applied
+    cloud_stats = {"min": torch.full((16, 3), -5.0), "max": torch.full((16, 3), 7.0)}
+    pre, _ = make_pre_post_processors(cfg, dataset_stats={**stats(), "observation.point_cloud": cloud_stats})
+    cloud = torch.rand(16, 3) * 2 - 0.5
+    frame = {"observation.state": torch.tensor([-1.0, 1.0, 3.0, 1.0]), "observation.point_cloud": cloud, "task": "x"}
+    out = pre(dict(frame))
+    torch.testing.assert_close(out["observation.state"], torch.tensor([[-1.0, 0.0, 1.0, 0.0]]))
+    assert torch.equal(out["observation.point_cloud"], cloud)
+    # without statistics for the cloud the processors are built all the same
+    make_pre_post_processors(cfg, dataset_stats=stats())
+
+    pre.save_pretrained(tmp_path)
+    overrides = {"normalizer_processor": {"stats": {**stats(), "observation.point_cloud": cloud_stats}}}
+    reloaded = PolicyProcessorPipeline.from_pretrained(
+        tmp_path, config_filename="policy_preprocessor.json", overrides=overrides
+    )
+    assert torch.equal(reloaded(dict(frame))["observation.point_cloud"], cloud)

@@ -90,8 +90,8 @@ class MetaWorldPointCloud:
         depth = renderer.render()  # metres along the optical axis
         renderer.disable_depth_rendering()
         intrinsics = camera_intrinsics(float(self.model.cam_fovy[cam_id]), self.image_size, self.image_size)
-        points = camera_to_world(depth_to_points(depth, intrinsics), self.data.cam_xpos[cam_id], self.data.cam_xmat[cam_id])
-        points = points.reshape(-1, 3)
+        in_camera_frame = depth_to_points(depth, intrinsics)
+        points = camera_to_world(in_camera_frame, self.data.cam_xpos[cam_id], self.data.cam_xmat[cam_id]).reshape(-1, 3)
         if self.use_color:
             renderer.update_scene(self.data, camera=camera)
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
@@ -106,8 +106,8 @@ class MetaWorldPointCloud:
         points = points[crop_to_workspace(points, self.workspace_low, self.workspace_high)]
         if len(points) == 0:
             raise RuntimeError(
-                f"No point of cameras {list(self.cameras)} lies in the workspace box low={self.workspace_low.tolist()}, "
-                f"high={self.workspace_high.tolist()}."
+                f"No point of cameras {list(self.cameras)} lies in the workspace box "
+                f"low={self.workspace_low.tolist()}, high={self.workspace_high.tolist()}."
             )
         return points[farthest_point_sample(points, self.num_points)].astype(np.float32)
 
