@@ -3,6 +3,7 @@
     lerobot-onestep demo [--out outputs/demo] [--steps N] [--episodes-train N] [--episodes-eval N] [--fast]
     lerobot-onestep bench success --tasks push-v3 ... --methods onestep_flow,fm10,fm1 --steps N --episodes N --out DIR
     lerobot-onestep bench latency [--quick] --json PATH
+    lerobot-onestep bench figures --bench DIR --out DIR
 """
 
 from __future__ import annotations
@@ -96,6 +97,14 @@ def _add_bench_parser(subparsers) -> None:
     )
     s.add_argument("--out", default="outputs/bench_success", help="output directory (default outputs/bench_success)")
 
+    fig = kinds.add_parser(
+        "figures",
+        help="pictures of the multimodal track from a bench success run on pointmass-bimodal",
+        description="Rollouts on the map, sampler paths of 100 noise samples, DCT spectra of sampled chunks.",
+    )
+    fig.add_argument("--bench", dest="bench_path", required=True, help="output directory of a bench success run")
+    fig.add_argument("--out", required=True, help="where to write rollouts.png, flows.png, spectrum.png")
+
     lat = kinds.add_parser("latency", help="per-chunk inference latency of onestep_flow and baselines")
     lat.add_argument("--quick", action="store_true", help="fewer repetitions and sizes")
     lat.add_argument("--json", required=True, help="where to write the results JSON")
@@ -176,6 +185,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             image_size=_positive(parser, "--image-size", args.image_size),
             extra_flags=args.train_arg,
         )
+        return 0
+
+    if args.bench == "figures":
+        from .bench.multimodal import make_figures
+
+        summary = make_figures(args.bench_path, args.out)
+        print(f"Wrote rollouts.png, flows.png and spectrum.png in {args.out}; high-band energy / expert's:")
+        for method, ratio in summary["high_band_ratio"].items():
+            print(f"  {method}: {ratio:.2f}")
         return 0
 
     # bench latency: written and maintained in lerobot_onestep.bench.latency.
