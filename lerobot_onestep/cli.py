@@ -78,8 +78,9 @@ def _add_bench_parser(subparsers) -> None:
     s.add_argument(
         "--obs-type",
         default="state",
-        choices=["state", "pixels_state"],
-        help="state, or pixels_state to add a camera (the image track); default state",
+        choices=["state", "pixels_state", "pointcloud_state"],
+        help="state, pixels_state (adds a camera: the image track) or pointcloud_state (adds a 512-point cloud "
+        "from depth cameras, Meta-World only); default state",
     )
     s.add_argument("--image-size", type=int, default=84, help="camera image side with pixels_state (default 84)")
     s.add_argument(

@@ -239,3 +239,38 @@ def test_evaluation_refuses_demo_seeds(demo_root, tmp_path):
         evaluate_policy(checkpoint, TASK, n_episodes=3, seed_start=demo_seed)
     with pytest.raises(ValueError, match="demonstration seeds"):
         evaluate_policy(checkpoint, TASK, n_episodes=2, seed_start=2000, exclude_seeds=[2001])
+
+
+def test_pointcloud_observations_reach_the_dataset_and_the_lerobot_batch(tmp_path):
+    from lerobot.envs.utils import preprocess_observation
+    from lerobot_onestep.sim.pointcloud_camera import METAWORLD_WORKSPACE_HIGH, METAWORLD_WORKSPACE_LOW
+
+    cfg = OneStepMetaworldEnvConfig(task=TASK, obs_type="pointcloud_state", num_points=64, point_cloud_image_size=48)
+    assert cfg.features["point_cloud"].shape == (64, 3)
+    assert cfg.features_map["point_cloud"] == "observation.point_cloud"
+    env = MetaWorldEnv(TASK, **{k: v for k, v in cfg.gym_kwargs.items() if k != "task"})
+    observation, _ = env.reset(seed=0)
+    cloud = observation["point_cloud"]
+    assert cloud.shape == (64, 3) and cloud.dtype == np.float32
+    assert (cloud >= np.array(METAWORLD_WORKSPACE_LOW) - 1e-6).all()
+    assert (cloud <= np.array(METAWORLD_WORKSPACE_HIGH) + 1e-6).all()
+    batch = preprocess_observation({k: v[None] for k, v in observation.items()})
+    assert batch["observation.point_cloud"].shape == (1, 64, 3)
+    env.close()
+
+    root = generate_demos(
+        TASK, 1, tmp_path / "pc", obs_type="pointcloud_state", max_steps=DEMO_MAX_STEPS, progress=False
+    )
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    frame = LeRobotDataset("local/pc", root=root)[0]
+    assert frame["observation.point_cloud"].shape == (512, 3)
+
+
+def test_pointcloud_obs_type_is_metaworld_only_and_validated():
+    with pytest.raises(ValueError, match="num_points=0"):
+        OneStepMetaworldEnvConfig(task=TASK, obs_type="pointcloud_state", num_points=0)
+    with pytest.raises(ValueError, match="obs_type='pointcloud_state'"):
+        from lerobot_onestep.sim.pointmass_config import OneStepPointMassEnvConfig
+
+        OneStepPointMassEnvConfig(obs_type="pointcloud_state")

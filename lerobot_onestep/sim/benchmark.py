@@ -26,7 +26,7 @@ def prepare_demos(task: str, root: Path, n_episodes: int, obs_type: str = "state
     """Demonstrations of `task` at `root`, reusing the ones already there if they match."""
     try:
         info = read_demo_info(root)
-        same_images = obs_type == "state" or info["image_size"] == image_size
+        same_images = obs_type != "pixels_state" or info["image_size"] == image_size
         if info["task"] == task and len(info["seeds"]) == n_episodes and info["obs_type"] == obs_type and same_images:
             print(f"Reusing {n_episodes} {task} demonstrations in {root}")
             return root
@@ -132,7 +132,7 @@ def run_success_benchmark(
     after every evaluation so that an interrupted benchmark keeps what it measured. Evaluation runs on
     `eval_threads` torch threads, as in `run_demo`. `size` is the model size of every method
     (`methods.SIZES`); `obs_type="pixels_state"` adds a camera of `image_size` pixels to the demos and
-    the policies (the image track); `extra_flags` go to every lerobot-train run; `episode_length` is
+    the policies (the image track), "pointcloud_state" a 512-point cloud (Meta-World only); `extra_flags` go to every lerobot-train run; `episode_length` is
     each task's horizon unless given.
     """
     out = Path(out)

@@ -25,6 +25,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # gymnasium id of `lerobot_onestep.sim.metaworld_env.MetaWorldEnv`; the task is a keyword argument.
 GYM_ID = "lerobot_onestep/MetaWorld-v0"
 OBS_TYPES = ("state", "pixels_state")
+# Meta-World also renders point clouds from depth cameras (`pointcloud_camera.MetaWorldPointCloud`).
+METAWORLD_OBS_TYPES = (*OBS_TYPES, "pointcloud_state")
+POINT_CLOUD_KEY = "observation.point_cloud"  # = lerobot_onestep.pointcloud.OBS_POINT_CLOUD
 # Meta-World's own task horizon: its envs refuse to step past 500 steps.
 METAWORLD_MAX_PATH_LENGTH = 500
 
@@ -160,6 +163,12 @@ class OneStepMetaworldEnvConfig(OneStepSimEnvConfig):
         fps: Control rate; Meta-World steps its simulation at 80 Hz (frame_skip 5 of 2.5 ms).
         episode_length: At most Meta-World's horizon of 500 (its envs refuse to step past it).
         camera_name: Meta-World camera(s), e.g. "corner2" or "corner2,gripperPOV".
+        obs_type: "state", "pixels_state" or "pointcloud_state" (state plus a point cloud).
+        num_points: Points per cloud (obs_type="pointcloud_state").
+        point_cloud_cameras: Depth cameras whose clouds are merged, comma-separated; two cameras see
+            about twice the points in the workspace of one (push-v3: ~600 with corner + corner3, ~300 with
+            corner3 alone at 128 px).
+        point_cloud_image_size: Side of each rendered depth image.
         (other fields: see `OneStepSimEnvConfig`)
 
     lerobot-eval (0.6.1) renders videos of the first 10 episodes (frames from `render()`) whatever the
@@ -174,11 +183,40 @@ class OneStepMetaworldEnvConfig(OneStepSimEnvConfig):
     AGENT_POS_DIM: ClassVar[int] = AGENT_POS_DIM
     ENV_STATE_DIM: ClassVar[int] = ENV_STATE_DIM
     MAX_EPISODE_LENGTH: ClassVar[int] = METAWORLD_MAX_PATH_LENGTH
+    OBS_TYPES: ClassVar[tuple[str, ...]] = METAWORLD_OBS_TYPES
 
     task: str = "push-v3"
     fps: int = 80
     episode_length: int = METAWORLD_MAX_PATH_LENGTH
     camera_name: str = "corner2"
+    num_points: int = 512
+    point_cloud_cameras: str = "corner,corner3"
+    point_cloud_image_size: int = 128
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.obs_type == "pointcloud_state":
+            for attr in ("num_points", "point_cloud_image_size"):
+                if getattr(self, attr) < 1:
+                    raise ValueError(f"OneStepMetaworldEnvConfig.{attr}={getattr(self, attr)} is invalid: expected >= 1.")
+            if not parse_cameras(self.point_cloud_cameras):
+                raise ValueError(
+                    f"OneStepMetaworldEnvConfig.point_cloud_cameras={self.point_cloud_cameras!r} is invalid: "
+                    "expected one or more comma-separated camera names such as 'corner,corner3'."
+                )
+            self.features["point_cloud"] = PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, 3))
+            self.features_map["point_cloud"] = POINT_CLOUD_KEY
+
+    @property
+    def gym_kwargs(self) -> dict:
+        kwargs = super().gym_kwargs
+        if self.obs_type == "pointcloud_state":
+            kwargs |= {
+                "num_points": self.num_points,
+                "point_cloud_cameras": self.point_cloud_cameras,
+                "point_cloud_image_size": self.point_cloud_image_size,
+            }
+        return kwargs
 
     def validate_task(self) -> None:
         if not isinstance(self.task, str) or not self.task.endswith("-v3"):

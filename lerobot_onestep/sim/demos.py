@@ -12,7 +12,7 @@ from tqdm import tqdm
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
-from .configs import parse_cameras
+from .configs import POINT_CLOUD_KEY, parse_cameras
 from .tasks import SimTask, get_task
 
 # Written next to LeRobot's own metadata; LeRobotDataset leaves other files in meta/ alone.
@@ -30,7 +30,7 @@ ACTION_NAMES = ["dx", "dy", "dz", "grip"]
 
 
 def dataset_features(
-    obs_type: str, image_size: int, cameras: list[str], task: SimTask | None = None
+    obs_type: str, image_size: int, cameras: list[str], task: SimTask | None = None, num_points: int = 512
 ) -> dict[str, dict]:
     """LeRobotDataset feature spec for a task's env observations under their LeRobot names (Meta-World's
     when `task` is None)."""
@@ -45,6 +45,8 @@ def dataset_features(
         },
         ACTION: {"dtype": "float32", "shape": (len(names["action"]),), "names": names["action"]},
     }
+    if obs_type == "pointcloud_state":
+        features[POINT_CLOUD_KEY] = {"dtype": "float32", "shape": (num_points, 3), "names": ["points", "xyz"]}
     if obs_type == "pixels_state":
         for camera in cameras:
             features[f"{OBS_IMAGES}.{camera}"] = {
@@ -86,7 +88,8 @@ def generate_demos(
         n_episodes: Number of successful episodes to record.
         root: Directory of the new dataset; must not exist unless `overwrite`.
         seed_start: First seed tried.
-        obs_type: "state" or "pixels_state" (adds camera images, stored as PNG frames).
+        obs_type: "state", "pixels_state" (adds camera images, stored as PNG frames) or, on Meta-World,
+            "pointcloud_state" (adds `observation.point_cloud`, float32 (512, 3)).
         image_size: Side of the camera images.
         camera_name: Comma-separated camera names; default the env config's.
         max_steps: Steps allowed for the expert to succeed; default the env's horizon.
@@ -127,7 +130,7 @@ def generate_demos(
     dataset = LeRobotDataset.create(
         repo_id=repo_id or f"local/{task}",
         fps=env_cfg.fps,
-        features=dataset_features(obs_type, image_size, cameras, spec),
+        features=dataset_features(obs_type, image_size, cameras, spec, getattr(env_cfg, "num_points", 512)),
         root=root,
         robot_type=spec.robot_type,
         use_videos=False,
@@ -177,6 +180,7 @@ def generate_demos(
         "obs_type": obs_type,
         "image_size": image_size if obs_type == "pixels_state" else None,
         "camera_name": camera_name if obs_type == "pixels_state" else None,
+        **({"point_cloud_cameras": env_cfg.point_cloud_cameras} if obs_type == "pointcloud_state" else {}),
         "fps": env_cfg.fps,
         "max_steps": max_steps,
         "steps_after_success": steps_after_success,
@@ -203,6 +207,8 @@ def _expert_episode(
         frame = {OBS_STATE: observation["agent_pos"], OBS_ENV_STATE: observation["environment_state"], ACTION: action}
         for camera, image in observation.get("pixels", {}).items():
             frame[f"{OBS_IMAGES}.{camera}"] = image
+        if "point_cloud" in observation:
+            frame[POINT_CLOUD_KEY] = observation["point_cloud"]
         frame["task"] = env.task_description
         frames.append(frame)
         # Meta-World's env keeps going after a success; our wrapper's termination is ignored here so

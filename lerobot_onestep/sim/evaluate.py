@@ -27,7 +27,7 @@ from lerobot.scripts.lerobot_eval import rollout
 from lerobot.utils.constants import OBS_STATE
 from lerobot.utils.random_utils import set_seed
 
-from .configs import OneStepSimEnvConfig
+from .configs import POINT_CLOUD_KEY, OneStepSimEnvConfig
 from .demos import DEMO_INFO_FILE
 from .tasks import get_task
 
@@ -245,7 +245,8 @@ def evaluate_policy(
         task: Benchmark task name (`tasks.TASK_HELP`).
         n_episodes: Number of episodes, one per seed.
         seed_start: First evaluation seed.
-        obs_type: "state" or "pixels_state"; default: "pixels_state" if the policy has camera inputs.
+        obs_type: "state", "pixels_state" or "pointcloud_state"; default: from the policy's inputs
+            (cameras: pixels_state, `observation.point_cloud`: pointcloud_state).
         num_inference_steps: Override of the policy config's `num_inference_steps` (NFE), e.g. 1 or 10.
         episode_length: Steps before an episode counts as a failure; default the env's horizon.
         exclude_seeds: More seeds to refuse.
@@ -277,9 +278,12 @@ def evaluate_policy(
         policy_cfg.num_inference_steps = num_inference_steps
 
     cameras = [key.split(".")[-1] for key in policy_cfg.image_features]
+    point_cloud = policy_cfg.input_features.get(POINT_CLOUD_KEY)
     if obs_type is None:
-        obs_type = "pixels_state" if cameras else "state"
+        obs_type = "pixels_state" if cameras else "pointcloud_state" if point_cloud else "state"
     env_kwargs: dict[str, Any] = {"obs_type": obs_type}
+    if point_cloud is not None:
+        env_kwargs["num_points"] = int(point_cloud.shape[0])
     if episode_length is not None:
         env_kwargs["episode_length"] = episode_length
     if cameras:

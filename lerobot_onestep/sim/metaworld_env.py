@@ -25,7 +25,7 @@ from .configs import (  # noqa: E402
     AGENT_POS_DIM,
     ENV_STATE_DIM,
     METAWORLD_MAX_PATH_LENGTH,
-    OBS_TYPES,
+    METAWORLD_OBS_TYPES,
     parse_cameras,
 )
 
@@ -90,17 +90,22 @@ class MetaWorldEnv(gym.Env):
 
     Observations: "agent_pos" (4,) and "environment_state" (17,) float32, see `split_observation`; with
     obs_type="pixels_state" also "pixels": {camera: (image_size, image_size, 3) uint8} rendered offscreen
-    without shadows or reflections. Actions: (4,) in [-1, 1]. An episode terminates when Meta-World's
+    without shadows or reflections; with obs_type="pointcloud_state" also "point_cloud": (num_points, 3)
+    float32 world coordinates from depth cameras (`pointcloud_camera.MetaWorldPointCloud`). Actions: (4,)
+    in [-1, 1]. An episode terminates when Meta-World's
     `info["success"]` is set and is truncated after `episode_length` steps; `info["is_success"]` carries
     the flag where LeRobot's rollout looks for it.
 
     Args:
         task: Meta-World v3 task name.
-        obs_type: "state" or "pixels_state".
+        obs_type: "state", "pixels_state" or "pointcloud_state".
         episode_length: Truncation horizon, at most 500.
         image_size: Side of the camera observations.
         camera_name: Comma-separated camera names for the observations.
         render_size: Side of the frames `render()` returns (for videos).
+        num_points: Points per cloud (pointcloud_state).
+        point_cloud_cameras: Comma-separated depth cameras merged into the cloud (pointcloud_state).
+        point_cloud_image_size: Side of each depth image (pointcloud_state).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_FPS}
@@ -113,12 +118,15 @@ class MetaWorldEnv(gym.Env):
         image_size: int = 96,
         camera_name: str = "corner2",
         render_size: int = 256,
+        num_points: int = 512,
+        point_cloud_cameras: str = "corner,corner3",
+        point_cloud_image_size: int = 128,
     ):
         super().__init__()
         if task not in ALL_V3_ENVIRONMENTS:
             raise ValueError(f"Unknown Meta-World v3 task {task!r}; expected one of {task_names()}.")
-        if obs_type not in OBS_TYPES:
-            raise ValueError(f"obs_type={obs_type!r} is invalid: expected one of {OBS_TYPES}.")
+        if obs_type not in METAWORLD_OBS_TYPES:
+            raise ValueError(f"obs_type={obs_type!r} is invalid: expected one of {METAWORLD_OBS_TYPES}.")
         if not 1 <= episode_length <= METAWORLD_MAX_PATH_LENGTH:
             raise ValueError(f"episode_length={episode_length} is invalid: expected 1 to {METAWORLD_MAX_PATH_LENGTH}.")
         self.task = task
@@ -155,6 +163,14 @@ class MetaWorldEnv(gym.Env):
                     for camera in self.cameras
                 }
             )
+        self._point_cloud = None
+        if obs_type == "pointcloud_state":
+            from .pointcloud_camera import MetaWorldPointCloud
+
+            self._point_cloud = MetaWorldPointCloud(
+                self, parse_cameras(point_cloud_cameras), num_points=num_points, image_size=point_cloud_image_size
+            )
+            observation["point_cloud"] = spaces.Box(-np.inf, np.inf, shape=(num_points, 3), dtype=np.float32)
         self.observation_space = spaces.Dict(observation)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
 
@@ -185,6 +201,8 @@ class MetaWorldEnv(gym.Env):
         observation: dict[str, Any] = {"agent_pos": agent_pos, "environment_state": env_state}
         if self.obs_type == "pixels_state":
             observation["pixels"] = {camera: self._camera_image(camera, self.image_size) for camera in self.cameras}
+        if self._point_cloud is not None:
+            observation["point_cloud"] = self._point_cloud()
         return observation
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -211,6 +229,8 @@ class MetaWorldEnv(gym.Env):
         return self._camera_image(self.cameras[0], self.render_size)
 
     def close(self):
+        if self._point_cloud is not None:
+            self._point_cloud.close()
         for renderer in self._renderers.values():
             renderer.close()
         self._renderers.clear()
