@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
 
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
@@ -38,6 +40,30 @@ ENV_STATE_DIM = 17
 
 if GYM_ID not in gym.registry:
     gym.register(id=GYM_ID, entry_point="lerobot_onestep.sim.metaworld_env:MetaWorldEnv")
+
+
+def check_env_arguments(env: str, obs_type: str, obs_types: tuple[str, ...], episode_length: int, horizon: int) -> None:
+    """Raise a ValueError naming the argument if `obs_type` or `episode_length` is invalid for `env`."""
+    if obs_type not in obs_types:
+        raise ValueError(f"{env} obs_type={obs_type!r} is invalid: expected one of {obs_types}.")
+    if not 1 <= episode_length <= horizon:
+        raise ValueError(f"{env} episode_length={episode_length} is invalid: expected 1 to {horizon}.")
+
+
+def observation_spaces(
+    agent_pos_dim: int, env_state_dim: int, cameras: list[str] | None = None, image_size: int = 96
+) -> dict[str, spaces.Space]:
+    """The gymnasium spaces of the observations every benchmark env shares (see `OneStepSimEnvConfig`):
+    unbounded float32 agent_pos and environment_state, and uint8 images of `cameras` when given."""
+    observation: dict[str, spaces.Space] = {
+        "agent_pos": spaces.Box(-np.inf, np.inf, shape=(agent_pos_dim,), dtype=np.float32),
+        "environment_state": spaces.Box(-np.inf, np.inf, shape=(env_state_dim,), dtype=np.float32),
+    }
+    if cameras:
+        observation["pixels"] = spaces.Dict(
+            {camera: spaces.Box(0, 255, shape=(image_size, image_size, 3), dtype=np.uint8) for camera in cameras}
+        )
+    return observation
 
 
 def parse_cameras(camera_name: str) -> list[str]:

@@ -26,6 +26,8 @@ from .configs import (  # noqa: E402
     ENV_STATE_DIM,
     METAWORLD_MAX_PATH_LENGTH,
     METAWORLD_OBS_TYPES,
+    check_env_arguments,
+    observation_spaces,
     parse_cameras,
 )
 
@@ -125,10 +127,7 @@ class MetaWorldEnv(gym.Env):
         super().__init__()
         if task not in ALL_V3_ENVIRONMENTS:
             raise ValueError(f"Unknown Meta-World v3 task {task!r}; expected one of {task_names()}.")
-        if obs_type not in METAWORLD_OBS_TYPES:
-            raise ValueError(f"obs_type={obs_type!r} is invalid: expected one of {METAWORLD_OBS_TYPES}.")
-        if not 1 <= episode_length <= METAWORLD_MAX_PATH_LENGTH:
-            raise ValueError(f"episode_length={episode_length} is invalid: expected 1 to {METAWORLD_MAX_PATH_LENGTH}.")
+        check_env_arguments("MetaWorldEnv", obs_type, METAWORLD_OBS_TYPES, episode_length, METAWORLD_MAX_PATH_LENGTH)
         self.task = task
         self.task_description = task_description(task)
         self.obs_type = obs_type
@@ -152,17 +151,8 @@ class MetaWorldEnv(gym.Env):
         self._raw_obs = np.zeros(RAW_OBS_DIM)
         self._elapsed_steps = 0
 
-        observation = {
-            "agent_pos": spaces.Box(-np.inf, np.inf, shape=(AGENT_POS_DIM,), dtype=np.float32),
-            "environment_state": spaces.Box(-np.inf, np.inf, shape=(ENV_STATE_DIM,), dtype=np.float32),
-        }
-        if obs_type == "pixels_state":
-            observation["pixels"] = spaces.Dict(
-                {
-                    camera: spaces.Box(0, 255, shape=(image_size, image_size, 3), dtype=np.uint8)
-                    for camera in self.cameras
-                }
-            )
+        pixels = obs_type == "pixels_state"
+        observation = observation_spaces(AGENT_POS_DIM, ENV_STATE_DIM, self.cameras if pixels else None, image_size)
         self._point_cloud = None
         if obs_type == "pointcloud_state":
             from .pointcloud_camera import MetaWorldPointCloud

@@ -19,6 +19,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from .configs import check_env_arguments
 from .pointmass_config import (
     ACTION_DIM,
     ACTION_NAMES,
@@ -118,12 +119,7 @@ class PointMassEnv(gym.Env):
         super().__init__()
         if task not in TASKS:
             raise ValueError(f"PointMassEnv task={task!r} is invalid: expected one of {TASKS}.")
-        if obs_type not in OBS_TYPES:
-            raise ValueError(f"PointMassEnv obs_type={obs_type!r} is invalid: expected one of {OBS_TYPES}.")
-        if not 1 <= episode_length <= MAX_EPISODE_LENGTH:
-            raise ValueError(
-                f"PointMassEnv episode_length={episode_length} is invalid: expected 1 to {MAX_EPISODE_LENGTH}."
-            )
+        check_env_arguments("PointMassEnv", obs_type, OBS_TYPES, episode_length, MAX_EPISODE_LENGTH)
         if render_size < 1:
             raise ValueError(f"PointMassEnv render_size={render_size} is invalid: expected >= 1.")
         self.task = task
