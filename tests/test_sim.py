@@ -274,3 +274,49 @@ def test_pointcloud_obs_type_is_metaworld_only_and_validated():
         from lerobot_onestep.sim.pointmass_config import OneStepPointMassEnvConfig
 
         OneStepPointMassEnvConfig(obs_type="pointcloud_state")
+
+
+class FixedRoutePolicy(nn.Module):
+    """Drives the point mass around the obstacle on one side: waypoints beside it, then the goal."""
+
+    def __init__(self, side: float):
+        super().__init__()
+        self.side = side
+
+    def reset(self):
+        pass
+
+    def predict_action_chunk(self, batch):
+        xy = batch[OBS_STATE].numpy()
+        target = np.where(xy[:, 1:2] < 0.0, np.array([[0.6 * self.side, 0.0]]), np.array([[0.0, 1.0]]))
+        direction = target - xy
+        action = direction / np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-6)
+        return torch.from_numpy(action.astype(np.float32))[:, None]
+
+    def select_action(self, batch):
+        return self.predict_action_chunk(batch)[:, 0]
+
+
+def test_multimodal_evaluation_counts_routes_and_mode_commitment():
+    from lerobot_onestep.sim.evaluate import multimodal_summary
+    from lerobot_onestep.sim.pointmass_config import OneStepPointMassEnvConfig
+    from lerobot_onestep.sim.tasks import get_task
+
+    spec, cfg = get_task("pointmass-bimodal"), OneStepPointMassEnvConfig()
+    per_episode = []
+    for side in (-1.0, 1.0):
+        result = evaluate_loaded_policy(
+            FixedRoutePolicy(side), cfg, [1000, 1001], progress=False, return_trajectories=True
+        )
+        assert result["success_rate"] == 1.0
+        per_episode += result["per_episode"]
+    summary = multimodal_summary(spec, per_episode, cfg.fps)
+    assert summary["route_counts"] == {"left": 2, "right": 2} and summary["mode_commitment"] == 1.0
+    assert [e["route"] for e in per_episode] == ["left", "left", "right", "right"]
+    assert all(len(e["states"]) == e["length"] + 1 for e in per_episode)
+    assert summary["mean_jerk"] > 0
+    # Straight at the obstacle: a blend of the two routes, and no success.
+    straight = evaluate_loaded_policy(FixedRoutePolicy(0.0), cfg, [1000], progress=False, return_trajectories=True)
+    summary = multimodal_summary(spec, straight["per_episode"], cfg.fps)
+    assert summary["route_counts"] == {"blend": 1} and summary["mode_commitment"] == 0.0
+    assert straight["success_rate"] == 0.0
