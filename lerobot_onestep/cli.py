@@ -3,7 +3,7 @@
     lerobot-onestep demo [--out outputs/demo] [--steps N] [--episodes-train N] [--episodes-eval N] [--fast]
     lerobot-onestep bench success --tasks push-v3 ... --methods onestep_flow,fm10,fm1 --steps N --episodes N --out DIR
     lerobot-onestep bench latency [--quick] --json PATH
-    lerobot-onestep bench figures --bench DIR --out DIR
+    lerobot-onestep bench figures --bench DIR [DIR ...] --out DIR
 """
 
 from __future__ import annotations
@@ -103,7 +103,9 @@ def _add_bench_parser(subparsers) -> None:
         help="pictures of the multimodal track from a bench success run on pointmass-bimodal",
         description="Rollouts on the map, sampler paths of 100 noise samples, DCT spectra of sampled chunks.",
     )
-    fig.add_argument("--bench", dest="bench_path", required=True, help="output directory of a bench success run")
+    fig.add_argument(
+        "--bench", dest="bench_path", nargs="+", required=True, help="output directories of bench success runs"
+    )
     fig.add_argument("--out", required=True, help="where to write rollouts.png, flows.png, spectrum.png")
 
     lat = kinds.add_parser("latency", help="per-chunk inference latency of onestep_flow and baselines")

@@ -313,7 +313,8 @@ def test_multimodal_evaluation_counts_routes_and_mode_commitment():
     summary = multimodal_summary(spec, per_episode, cfg.fps)
     assert summary["route_counts"] == {"left": 2, "right": 2} and summary["mode_commitment"] == 1.0
     assert [e["route"] for e in per_episode] == ["left", "left", "right", "right"]
-    assert all(len(e["states"]) == e["length"] + 1 for e in per_episode)
+    assert all(len(e["states"]) == e["length"] for e in per_episode)
+    assert all(abs(e["states"][-1][1]) > 0.5 for e in per_episode)  # near the goal, not back at the start
     assert summary["mean_jerk"] > 0
     # Straight at the obstacle: a blend of the two routes, and no success.
     straight = evaluate_loaded_policy(FixedRoutePolicy(0.0), cfg, [1000], progress=False, return_trajectories=True)

@@ -1,6 +1,6 @@
 """Pictures of the multimodal track from a `lerobot-onestep bench success` run on `pointmass-bimodal`.
 
-    lerobot-onestep bench figures --bench outputs/bench_pointmass --out docs/multimodal
+    lerobot-onestep bench figures --bench outputs/bench_pointmass [more runs ...] --out docs/multimodal
 
 * `rollouts.png`: every evaluation episode of every method drawn on the 2-D map, coloured by route
   (left, right, blend), the executed paths being the `observation.state` rows the evaluation kept.
@@ -29,6 +29,9 @@ import torch
 from torch import Tensor
 
 from ..losses import dct_ii
+from ..sim.evaluate import multimodal_summary
+from ..sim.report import markdown_table
+from ..sim.tasks import get_task
 
 ROUTE_COLOURS = {"left": "tab:blue", "right": "tab:orange", "blend": "tab:red", "over": "tab:green"}
 
@@ -130,7 +133,7 @@ def figure_rollouts(rows: list[dict[str, Any]], path: Path) -> Path:
     fig, axes = plt.subplots(n_rows, cols, figsize=(3.0 * cols, 3.2 * n_rows), squeeze=False)
     for ax, row in zip(axes.flat, rows, strict=False):
         for episode in row["per_episode"]:
-            xy = np.asarray(episode["states"])[:, :2]
+            xy = np.asarray(episode["states"][: episode["length"]])[:, :2]
             ax.plot(xy[:, 0], xy[:, 1], color=ROUTE_COLOURS.get(episode["route"], "k"), lw=0.6, alpha=0.5)
         ax.add_patch(plt.Circle(OBSTACLE_CENTER, OBSTACLE_RADIUS, color="0.3"))
         ax.plot(*START, "k^", ms=5)
@@ -185,21 +188,31 @@ def figure_spectrum(spectra: dict[str, np.ndarray], expert: np.ndarray, path: Pa
 
 
 def make_figures(
-    bench_dir: str | Path,
+    bench_dirs: str | Path | list[str | Path],
     out_dir: str | Path,
     task: str = "pointmass-bimodal",
     n_samples: int = 100,
     n_chunks: int = 256,
     seed: int = 0,
 ) -> dict[str, Any]:
-    """Write rollouts.png, flows.png, spectrum.png and figures.json (the spectra) under `out_dir`."""
+    """Write rollouts.png, flows.png, spectrum.png, results.md (the table with mode commitment and jerk) and
+    figures.json (the summaries and spectra) under `out_dir`."""
     torch.manual_seed(seed)
-    bench_dir, out_dir = Path(bench_dir), Path(out_dir)
+    if isinstance(bench_dirs, (str, Path)):
+        bench_dirs = [bench_dirs]
+    bench_dirs, out_dir = [Path(b) for b in bench_dirs], Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    bench = json.loads((bench_dir / "results.json").read_text())
-    rows = _runs(bench, task)
+    rows = [row for b in bench_dirs for row in _runs(json.loads((b / "results.json").read_text()), task)]
     if not rows:
-        raise ValueError(f"{bench_dir}/results.json has no results for task {task!r}.")
+        raise ValueError(f"No results for task {task!r} in {[str(b) for b in bench_dirs]}.")
+    bench_dir = bench_dirs[0]  # its demonstrations give the observations of the flow and spectrum figures
+    # Route labels, mode commitment and jerk are recomputed from the stored paths, so that results written
+    # by an earlier version of the metrics are scored as today's.
+    spec = get_task(task)
+    fps = spec.env_config().fps
+    for row in rows:
+        row.update(multimodal_summary(spec, row["per_episode"], fps))
+    (out_dir / "results.md").write_text(markdown_table(rows) + "\n")
     dataset_root = bench_dir / "data" / task
     figure_rollouts(rows, out_dir / "rollouts.png")
 
@@ -223,7 +236,8 @@ def make_figures(
     figure_flows(flow_runs, [b for _, _, b in runs], out_dir / "flows.png", n_samples, seed)
     summary = {
         "task": task,
-        "bench": str(bench_dir),
+        "results": [{k: v for k, v in row.items() if k not in ("per_episode", "train_flags")} for row in rows],
+        "bench": [str(b) for b in bench_dirs],
         "flow_frames": list(frames),
         "n_chunks": n_chunks,
         "expert_spectrum": expert.tolist(),
@@ -278,7 +292,7 @@ def total_frames(dataset_root: Path) -> int:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--bench", required=True, help="output directory of a bench success run")
+    parser.add_argument("--bench", nargs="+", required=True, help="output directories of bench success runs")
     parser.add_argument("--out", required=True, help="where to write the pictures")
     parser.add_argument("--task", default="pointmass-bimodal")
     args = parser.parse_args(argv)

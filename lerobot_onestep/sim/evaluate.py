@@ -101,8 +101,9 @@ def evaluate_loaded_policy(
         batch_size: Episodes run side by side in one vector env; extra slots of the last batch run on
             the following seeds and are discarded.
         progress: Show a tqdm progress bar over episodes.
-        return_trajectories: Also keep each episode's `observation.state` at every step (length + 1
-            rows, the env's units) and executed actions under `per_episode[i]["states"]` / `["actions"]`.
+        return_trajectories: Also keep each episode's `observation.state` at every step (`length` rows,
+            the env's units, the observation each action answered) and the executed actions under
+            `per_episode[i]["states"]` / `["actions"]`.
 
     Returns:
         A dict with `n_episodes`, `successes`, `success_rate`, `success_ci95` (Wilson), `mean_episode_length`,
@@ -149,7 +150,9 @@ def evaluate_loaded_policy(
                         }
                     )
                     if return_trajectories:
-                        per_episode[-1]["states"] = data["observation"][OBS_STATE][i, : n + 1].tolist()
+                        # The observation after the last step is the next episode's first under
+                        # LeRobot's same-step autoreset: the n observations the actions answered are kept.
+                        per_episode[-1]["states"] = data["observation"][OBS_STATE][i, :n].tolist()
                         per_episode[-1]["actions"] = data["action"][i, :n].tolist()
                 bar.update(len(batch_seeds))
                 bar.set_postfix(success=f"{np.mean([e['success'] for e in per_episode]):.2f}")
@@ -180,7 +183,10 @@ def multimodal_summary(spec, per_episode: list[dict[str, Any]], fps: float) -> d
     from .pointmass_env import mode_commitment
 
     for episode in per_episode:
-        episode.update(spec.episode_metrics(episode["states"], fps))
+        # Results written before the autoreset row was dropped hold length + 1 states; the last is the
+        # next episode's start.
+        states = episode["states"][: episode["length"]]
+        episode.update(spec.episode_metrics(states, fps))
     labels = [e["route"] for e in per_episode]
     return {
         "mode_commitment": float(mode_commitment(labels)),
