@@ -134,3 +134,33 @@ def test_demo_runs_end_to_end_and_lerobot_eval_accepts_the_env(tmp_path):
     )
     info = json.loads((eval_dir / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
+
+
+def test_bench_success_rejects_unknown_tasks_before_doing_work(capsys):
+    with pytest.raises(SystemExit):
+        main(["bench", "success", "--tasks", "push-v3", "nope-task", "--out", "unused"])
+    assert "nope-task" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_multimodal_track_end_to_end_on_a_tiny_budget(tmp_path):
+    """bench success on the point mass (routes, mode commitment, jerk), then bench figures from it."""
+    out = tmp_path / "pm"
+    args = ["bench", "success", "--tasks", "pointmass-bimodal", "--methods", "onestep_flow,diffusion_ddim2"]
+    args += ["--steps", "3", "--episodes", "2", "--demos", "4", "--batch-size", "8", "--size", "bench"]
+    args += ["--out", str(out)]
+    run_cli([lerobot_cli("lerobot-onestep"), *args], cwd=tmp_path)
+    rows = json.loads((out / "results.json").read_text())["results"]
+    assert [r["method"] for r in rows] == ["onestep_flow", "diffusion_ddim2"]
+    for row in rows:
+        assert row["n_episodes"] == 2 and set(row["route_counts"]) <= {"left", "right", "blend"}
+        assert sum(row["route_counts"].values()) == 2 and 0.0 <= row["mode_commitment"] <= 1.0
+        assert all(len(e["states"]) == e["length"] for e in row["per_episode"])
+    assert "mode commitment" in (out / "results.md").read_text()
+
+    figures = tmp_path / "figures"
+    run_cli([lerobot_cli("lerobot-onestep"), "bench", "figures", "--bench", str(out), "--out", str(figures)], cwd=tmp_path)
+    for name in ("rollouts.png", "flows.png", "spectrum.png", "results.md"):
+        assert (figures / name).stat().st_size > 0
+    summary = json.loads((figures / "figures.json").read_text())
+    assert set(summary["spectra"]) == {"onestep_flow", "diffusion_ddim2"} and len(summary["expert_spectrum"]) == 16
