@@ -84,6 +84,17 @@ def _add_bench_parser(subparsers) -> None:
     )
     s.add_argument("--image-size", type=int, default=84, help="camera image side with pixels_state (default 84)")
     s.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the evaluations in --out/results.json and reuse finished lerobot-train runs of the same command",
+    )
+    s.add_argument(
+        "--eval-batch-size",
+        type=int,
+        default=1,
+        help="episodes evaluated side by side (default 1; chunk latencies are then per batch)",
+    )
+    s.add_argument(
         "--train-arg",
         action="append",
         default=[],
@@ -187,6 +198,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             obs_type=args.obs_type,
             image_size=_positive(parser, "--image-size", args.image_size),
             extra_flags=args.train_arg,
+            resume=args.resume,
+            eval_batch_size=_positive(parser, "--eval-batch-size", args.eval_batch_size),
         )
         return 0
 

@@ -164,3 +164,42 @@ def test_multimodal_track_end_to_end_on_a_tiny_budget(tmp_path):
         assert (figures / name).stat().st_size > 0
     summary = json.loads((figures / "figures.json").read_text())
     assert set(summary["spectra"]) == {"onestep_flow", "diffusion_ddim2"} and len(summary["expert_spectrum"]) == 16
+
+
+def test_resumed_benchmark_reuses_finished_runs_and_evaluations(monkeypatch, tmp_path):
+    import lerobot_onestep.sim.benchmark as benchmark
+
+    calls = {"train": [], "eval": []}
+
+    def fake_train(data_root, run_dir, flags, *, steps, batch_size):
+        checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
+        checkpoint.mkdir(parents=True)
+        (checkpoint / "config.json").write_text("{}")
+        command = benchmark.lerobot_train_command(data_root, run_dir, flags, steps=steps, batch_size=batch_size)
+        run_dir.with_name(run_dir.name + ".log").write_text(" ".join(command) + "\nstep:1K\n")
+        calls["train"].append(run_dir.name)
+        return checkpoint
+
+    def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, episode_length, batch_size):
+        calls["eval"].append((task, num_inference_steps, batch_size))
+        return {"task": task, "num_inference_steps": num_inference_steps, "n_episodes": episodes, "successes": 1,
+                "success_rate": 1 / episodes, "success_ci95": [0.0, 0.5], "mean_episode_length": 9.0,
+                "median_chunk_latency_ms": 1.0, "per_episode": []}
+
+    monkeypatch.setattr(benchmark, "prepare_demos", lambda task, root, *a: root)
+    monkeypatch.setattr(benchmark, "train_policy", fake_train)
+    monkeypatch.setattr(benchmark, "evaluate_policy", fake_eval)
+    kwargs = {"steps": 5, "episodes": 4, "demos": 2, "size": "bench", "eval_batch_size": 2}
+    benchmark.run_success_benchmark(["push-v3"], ["fm10", "fm1"], tmp_path, **kwargs)
+    assert calls == {"train": ["fm"], "eval": [("push-v3", 10, 2), ("push-v3", 1, 2)]}
+
+    calls = {"train": [], "eval": []}
+    rows = benchmark.run_success_benchmark(["push-v3"], ["fm10", "fm1", "onestep_flow"], tmp_path, resume=True, **kwargs)
+    assert calls == {"train": ["onestep_flow"], "eval": [("push-v3", 1, 2)]}  # fm: trained and evaluated already
+    assert [r["method"] for r in rows] == ["fm10", "fm1", "onestep_flow"]
+
+    # Another command line (here: more steps) is a different run: trained again, not reused.
+    (tmp_path / "results.json").unlink()
+    calls = {"train": [], "eval": []}
+    benchmark.run_success_benchmark(["push-v3"], ["fm1"], tmp_path, resume=True, **{**kwargs, "steps": 6})
+    assert calls["train"] == ["fm"]

@@ -7,6 +7,7 @@ demonstrations (`evaluate_policy`).
 
 from __future__ import annotations
 
+import json
 import shutil
 import time
 from collections.abc import Sequence
@@ -19,7 +20,7 @@ from .demos import generate_demos, read_demo_info
 from .evaluate import DEFAULT_EVAL_SEED_START, evaluate_policy
 from .methods import resolve_method, short_run_flags
 from .report import markdown_table, write_report
-from .train import train_policy
+from .train import lerobot_train_command, train_policy
 
 
 def prepare_demos(task: str, root: Path, n_episodes: int, obs_type: str = "state", image_size: int = 96) -> Path:
@@ -33,6 +34,17 @@ def prepare_demos(task: str, root: Path, n_episodes: int, obs_type: str = "state
     except (FileNotFoundError, KeyError, ValueError):
         pass
     return generate_demos(task, n_episodes, root, obs_type=obs_type, image_size=image_size, overwrite=True)
+
+
+def _finished_run(run_dir: Path, data_root: Path, flags: Sequence[str], steps: int, batch_size: int) -> Path | None:
+    """The checkpoint of a lerobot-train run at `run_dir` that finished with exactly the command line
+    `train_policy` would use now, else None."""
+    checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
+    log = run_dir.with_name(run_dir.name + ".log")
+    if not (checkpoint / "config.json").exists() or not log.exists():
+        return None
+    command = " ".join(lerobot_train_command(data_root, run_dir, flags, steps=steps, batch_size=batch_size))
+    return checkpoint if log.read_text().splitlines()[0] == command else None
 
 
 def _fresh_dir(path: Path) -> Path:
@@ -124,6 +136,8 @@ def run_success_benchmark(
     obs_type: str = "state",
     image_size: int = 84,
     extra_flags: Sequence[str] = (),
+    resume: bool = False,
+    eval_batch_size: int = 1,
 ) -> list[dict[str, Any]]:
     """Train every method on the same demonstrations and steps, evaluate each on the same seeds.
 
@@ -132,13 +146,21 @@ def run_success_benchmark(
     after every evaluation so that an interrupted benchmark keeps what it measured. Evaluation runs on
     `eval_threads` torch threads, as in `run_demo`. `size` is the model size of every method
     (`methods.SIZES`); `obs_type="pixels_state"` adds a camera of `image_size` pixels to the demos and
-    the policies (the image track), "pointcloud_state" a 512-point cloud (Meta-World only); `extra_flags` go to every lerobot-train run; `episode_length` is
-    each task's horizon unless given.
+    the policies (the image track), "pointcloud_state" a 512-point cloud (Meta-World only);
+    `extra_flags` go to every lerobot-train run; `episode_length` is each task's horizon unless given.
+
+    With `resume`, the evaluations already in `out`/results.json are kept and not rerun, and a run whose
+    lerobot-train finished with the same command line is not trained again. `eval_batch_size` episodes
+    run side by side (a vector env, one batched policy call per step): the rates are those of batch 1,
+    the chunk latencies are of a batch (the latency benchmark measures batch 1).
     """
     out = Path(out)
     torch.set_num_threads(eval_threads)
     resolved = [resolve_method(m, size) for m in methods]
     rows: list[dict[str, Any]] = []
+    if resume and (out / "results.json").exists():
+        rows = json.loads((out / "results.json").read_text())["results"]
+        print(f"Resuming: keeping {len(rows)} evaluations from {out / 'results.json'}")
     meta = {
         "tasks": list(tasks),
         "methods": [m.name for m in resolved],
@@ -152,19 +174,27 @@ def run_success_benchmark(
         "episodes": episodes,
         "episode_length": episode_length,
         "seed_start": seed_start,
+        "eval_batch_size": eval_batch_size,
         "train_s": {},
     }
     for task in tasks:
         data_root = prepare_demos(task, out / "data" / task, demos, obs_type, image_size)
         for run in dict.fromkeys(m.run for m in resolved):
-            run_methods = [m for m in resolved if m.run == run]
+            done = {(r["task"], r["method"]) for r in rows}
+            run_methods = [m for m in resolved if m.run == run and (task, m.name) not in done]
+            if not run_methods:
+                continue
             flags = (*run_methods[0].train_flags, *short_run_flags(run_methods[0], steps), *extra_flags)
             names = ", ".join(m.name for m in run_methods)
-            print(f"[{task}] training {run} ({names}) for {steps} steps ...", flush=True)
-            t = time.perf_counter()
-            run_dir = _fresh_dir(out / "train" / task / run)
-            checkpoint = train_policy(data_root, run_dir, flags, steps=steps, batch_size=batch_size)
-            meta["train_s"][f"{task}/{run}"] = time.perf_counter() - t
+            run_dir = out / "train" / task / run
+            checkpoint = _finished_run(run_dir, data_root, flags, steps, batch_size) if resume else None
+            if checkpoint is None:
+                print(f"[{task}] training {run} ({names}) for {steps} steps ...", flush=True)
+                t = time.perf_counter()
+                checkpoint = train_policy(data_root, _fresh_dir(run_dir), flags, steps=steps, batch_size=batch_size)
+                meta["train_s"][f"{task}/{run}"] = time.perf_counter() - t
+            else:
+                print(f"[{task}] reusing the finished run {run_dir} ({names})", flush=True)
             for method in run_methods:
                 result = evaluate_policy(
                     checkpoint,
@@ -173,6 +203,7 @@ def run_success_benchmark(
                     seed_start,
                     num_inference_steps=method.num_inference_steps,
                     episode_length=episode_length,
+                    batch_size=eval_batch_size,
                 )
                 rows.append({"method": method.name, "train_flags": list(flags), **result})
                 write_report(rows, out, meta, title=f"Success rates ({steps} steps, {demos} demos)")
