@@ -346,11 +346,19 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         if not torch.isfinite(x1).all():
             raise ValueError(f"'{ACTION}' contains NaN or inf values.")
         b = x1.shape[0]
-        if b < cfg.min_batch_size():
-            raise ValueError(
-                f"onestep_flow needs a batch of at least {cfg.min_batch_size()} samples to split it into a flow "
-                f"part (flow_batch_ratio={cfg.flow_batch_ratio}, >= 2 samples for CFM's in-batch negatives) and "
-                f"a consistency part; got batch size {b}."
+        # lerobot-train keeps an epoch's last, partial batch (drop_last=False): a batch too small to split
+        # into a flow part (>= 2 samples for CFM's in-batch negatives) and a consistency part trains the
+        # flow part only, with plain flow matching below 2 samples, instead of ending the run.
+        undersized = b < cfg.min_batch_size()
+        use_consistency = cfg.uses_consistency and not undersized
+        use_cfm = cfg.use_cfm and b >= 2
+        if undersized:
+            logger.warning(
+                "onestep_flow: a batch of %d samples is too small to split (flow_batch_ratio=%s, min %d); "
+                "training its flow part only this step.",
+                b,
+                cfg.flow_batch_ratio,
+                cfg.min_batch_size(),
             )
         pad = batch.get(f"{ACTION}_is_pad")
         valid = torch.ones(x1.shape[:2], dtype=torch.bool, device=x1.device) if pad is None else ~pad.bool()
@@ -362,7 +370,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         x0 = torch.randn(x1.shape, generator=gen, device=device, dtype=x1.dtype)
 
         # 2. Partition the batch into the flow part (F) and the consistency part (C).
-        n_flow = flow_part_size(b, cfg.flow_batch_ratio) if cfg.uses_consistency else b
+        n_flow = flow_part_size(b, cfg.flow_batch_ratio) if use_consistency else b
         flow, cons = slice(0, n_flow), slice(n_flow, b)
         x0_f, x1_f, valid_f = x0[flow], x1[flow], valid[flow]
         v_true_f = x1_f - x0_f
@@ -378,8 +386,9 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             inputs_cond.append(cond[flow])
 
         # 4. Consistency part: the teacher's target for the span-conditioned velocity (Algorithm 1).
+        # (No extra key in `info` for it: lerobot-train reduces its metrics across ranks by name.)
         info: dict[str, float] = {}
-        if cfg.uses_consistency:
+        if use_consistency:
             x0_c, x1_c = x0[cons], x1[cons]
             n_cons = b - n_flow
             with torch.no_grad():
@@ -418,7 +427,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         v_a = v_all[:n_flow]
 
         # 6. Losses (Eq. 12): L_RCAF + L_CFM + lambda_freq * alpha_curr * L_DTFC.
-        if cfg.use_cfm:
+        if use_cfm:
             loss_flow = losses.cfm_loss(v_a, v_true_f, margin=cfg.cfm_margin, weight=cfg.cfm_weight, valid=valid_f)
             with torch.no_grad():
                 l_pos, l_neg = losses.cfm_terms(v_a, v_true_f, valid=valid_f)
@@ -439,7 +448,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             info["loss_dtfc"] = loss_dtfc.item()
             info["dtfc_alpha_curr"] = alpha_curr
 
-        if cfg.uses_consistency:
+        if use_consistency:
             v_s = v_all[-(b - n_flow) :]
             loss_cons = losses.rcaf_loss(v_s, v_target_c, valid=valid[cons])
             total = total + loss_cons

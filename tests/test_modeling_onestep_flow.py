@@ -303,10 +303,18 @@ def test_training_noise_is_a_function_of_seed_and_step(features):
     assert not torch.equal(a, c)
 
 
-def test_batch_too_small_to_split_raises(features):
+@pytest.mark.parametrize("batch_size", [1, 2])
+def test_an_epochs_last_tiny_batch_trains_the_flow_part_only(features, batch_size, caplog):
+    # lerobot-train keeps partial batches: a dataset of 32k + 1 frames ends each epoch with one sample.
     policy = make_policy(features).train()
-    with pytest.raises(ValueError, match="batch of at least 3"):
-        policy.forward(make_batch(batch_size=2))
+    with caplog.at_level("WARNING"):
+        loss, info = policy.forward(make_batch(batch_size=batch_size))
+    assert torch.isfinite(loss)
+    assert "loss_rcaf" not in info and ("cfm_l_neg_mean" in info) == (batch_size >= 2)
+    loss.backward()
+    assert "too small to split" in caplog.text
+    _, info = policy.forward(make_batch(batch_size=3))
+    assert "loss_rcaf" in info
 
 
 def test_forward_rejects_bad_actions(features):
