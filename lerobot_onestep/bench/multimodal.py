@@ -95,8 +95,8 @@ def chunk_spectrum(chunks: Tensor) -> np.ndarray:
     return dct_ii(chunks.to(torch.float64), dim=-2).abs().mean(dim=(0, 2)).numpy()
 
 
-def _dataset_batch(policy, dataset_root: Path, indices: list[int]) -> dict[str, Any]:
-    """Frames `indices` of a LeRobotDataset with the policy's observation and action windows, collated."""
+def _policy_dataset(policy, dataset_root: Path):
+    """The LeRobotDataset at `dataset_root` with the policy's observation and action windows."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
     meta = LeRobotDatasetMetadata(f"local/{dataset_root.name}", root=dataset_root)
@@ -106,7 +106,11 @@ def _dataset_batch(policy, dataset_root: Path, indices: list[int]) -> dict[str, 
         if cfg.observation_delta_indices is not None:
             deltas[key] = [i / meta.fps for i in cfg.observation_delta_indices]
     deltas["action"] = [i / meta.fps for i in cfg.action_delta_indices]
-    dataset = LeRobotDataset(f"local/{dataset_root.name}", root=dataset_root, delta_timestamps=deltas)
+    return LeRobotDataset(f"local/{dataset_root.name}", root=dataset_root, delta_timestamps=deltas)
+
+
+def _collate(dataset, indices: list[int]) -> dict[str, Any]:
+    """Frames `indices` of `dataset`, stacked into one batch."""
     items = [dataset[i] for i in indices]
     batch: dict[str, Any] = {}
     for key in items[0]:
@@ -221,15 +225,16 @@ def make_figures(
     rng = np.random.default_rng(seed)
     for row in rows:
         policy, preprocessor = load_run(row["checkpoint"], row["num_inference_steps"])
-        total = total_frames(dataset_root)
+        dataset = _policy_dataset(policy, dataset_root)
+        total = dataset.meta.total_frames
         indices = sorted(rng.choice(total, size=min(n_chunks, total), replace=False).tolist())
-        batch = preprocessor(_dataset_batch(policy, dataset_root, indices))
+        batch = preprocessor(_collate(dataset, indices))
         noise = torch.randn(batch["action"].shape, generator=torch.Generator().manual_seed(seed))
         chunks = sampling_path(policy, batch, noise)[-1]
         spectra[row["method"]] = chunk_spectrum(chunks)
         if expert is None:
             expert = chunk_spectrum(batch["action"])
-        runs.append((row["method"], policy, preprocessor(_dataset_batch(policy, dataset_root, list(frames)))))
+        runs.append((row["method"], policy, preprocessor(_collate(dataset, list(frames)))))
     figure_spectrum(spectra, expert, out_dir / "spectrum.png")
     # Flow panels: one observation pair per method (each method's own observation window).
     flow_runs = [(label, policy) for label, policy, _ in runs]
@@ -283,11 +288,6 @@ def figure_flows(runs: list[tuple[str, Any]], batches: list[dict[str, Any]], pat
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
-
-
-def total_frames(dataset_root: Path) -> int:
-    info = json.loads((dataset_root / "meta" / "info.json").read_text())
-    return int(info["total_frames"])
 
 
 def main(argv=None) -> None:

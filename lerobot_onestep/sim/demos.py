@@ -30,11 +30,9 @@ ACTION_NAMES = ["dx", "dy", "dz", "grip"]
 
 
 def dataset_features(
-    obs_type: str, image_size: int, cameras: list[str], task: SimTask | None = None, num_points: int = 512
+    task: SimTask, obs_type: str, image_size: int, cameras: list[str], num_points: int = 512
 ) -> dict[str, dict]:
-    """LeRobotDataset feature spec for a task's env observations under their LeRobot names (Meta-World's
-    when `task` is None)."""
-    task = task or get_task("push-v3")
+    """LeRobotDataset feature spec for a task's env observations under their LeRobot names."""
     names = task.dataset_names()
     features = {
         OBS_STATE: {"dtype": "float32", "shape": (len(names["state"]),), "names": names["state"]},
@@ -130,7 +128,7 @@ def generate_demos(
     dataset = LeRobotDataset.create(
         repo_id=repo_id or f"local/{task}",
         fps=env_cfg.fps,
-        features=dataset_features(obs_type, image_size, cameras, spec, getattr(env_cfg, "num_points", 512)),
+        features=dataset_features(spec, obs_type, image_size, cameras, getattr(env_cfg, "num_points", 512)),
         root=root,
         robot_type=spec.robot_type,
         use_videos=False,
