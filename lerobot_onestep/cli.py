@@ -84,6 +84,12 @@ def _add_bench_parser(subparsers) -> None:
     )
     s.add_argument("--image-size", type=int, default=84, help="camera image side with pixels_state (default 84)")
     s.add_argument(
+        "--num-points",
+        type=int,
+        default=512,
+        help="points per cloud with pointcloud_state (default 512; loading cost grows with it, see docs/benchmarks.md)",
+    )
+    s.add_argument(
         "--resume",
         action="store_true",
         help="keep the evaluations in --out/results.json and reuse finished lerobot-train runs of the same command",
@@ -197,6 +203,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             size=args.size,
             obs_type=args.obs_type,
             image_size=_positive(parser, "--image-size", args.image_size),
+            num_points=_positive(parser, "--num-points", args.num_points),
             extra_flags=args.train_arg,
             resume=args.resume,
             eval_batch_size=_positive(parser, "--eval-batch-size", args.eval_batch_size),

@@ -265,6 +265,26 @@ def test_pointcloud_observations_reach_the_dataset_and_the_lerobot_batch(tmp_pat
 
     frame = LeRobotDataset("local/pc", root=root)[0]
     assert frame["observation.point_cloud"].shape == (512, 3)
+    assert read_demo_info(root)["num_points"] == 512
+
+    # A smaller cloud (cheaper to load) goes through the same path, and its size is recorded.
+    small = generate_demos(
+        TASK, 1, tmp_path / "pc64", obs_type="pointcloud_state", num_points=64, max_steps=DEMO_MAX_STEPS, progress=False
+    )
+    assert LeRobotDataset("local/pc64", root=small)[0]["observation.point_cloud"].shape == (64, 3)
+    assert read_demo_info(small)["num_points"] == 64
+    with pytest.raises(ValueError, match="num_points=64 needs obs_type='pointcloud_state'"):
+        generate_demos(TASK, 1, tmp_path / "state64", num_points=64, progress=False)
+
+
+def test_benchmark_matches_the_policy_point_count_to_the_demos():
+    from lerobot_onestep.sim.benchmark import _observation_flags
+    from lerobot_onestep.sim.methods import resolve_method
+
+    onestep, diffusion = resolve_method("onestep_flow", "bench"), resolve_method("diffusion_ddim10", "bench")
+    assert _observation_flags(onestep, "pointcloud_state", 256) == ("--policy.point_cloud_num_points=256",)
+    assert _observation_flags(onestep, "state", 256) == ()
+    assert _observation_flags(diffusion, "pointcloud_state", 256) == ()
 
 
 def test_pointcloud_obs_type_is_metaworld_only_and_validated():

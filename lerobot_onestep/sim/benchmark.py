@@ -23,17 +23,23 @@ from .report import markdown_table, write_report
 from .train import lerobot_train_command, train_policy
 
 
-def prepare_demos(task: str, root: Path, n_episodes: int, obs_type: str = "state", image_size: int = 96) -> Path:
+def prepare_demos(
+    task: str, root: Path, n_episodes: int, obs_type: str = "state", image_size: int = 96, num_points: int = 512
+) -> Path:
     """Demonstrations of `task` at `root`, reusing the ones already there if they match."""
     try:
         info = read_demo_info(root)
         same_images = obs_type != "pixels_state" or info["image_size"] == image_size
-        if info["task"] == task and len(info["seeds"]) == n_episodes and info["obs_type"] == obs_type and same_images:
+        # Clouds recorded before the point count was written to the demo record had 512 points.
+        same_points = obs_type != "pointcloud_state" or info.get("num_points", 512) == num_points
+        same_obs = info["obs_type"] == obs_type and same_images and same_points
+        if info["task"] == task and len(info["seeds"]) == n_episodes and same_obs:
             print(f"Reusing {n_episodes} {task} demonstrations in {root}")
             return root
     except (FileNotFoundError, KeyError, ValueError):
         pass
-    return generate_demos(task, n_episodes, root, obs_type=obs_type, image_size=image_size, overwrite=True)
+    points = {"num_points": num_points} if obs_type == "pointcloud_state" else {}
+    return generate_demos(task, n_episodes, root, obs_type=obs_type, image_size=image_size, overwrite=True, **points)
 
 
 def _finished_run(run_dir: Path, data_root: Path, flags: Sequence[str], steps: int, batch_size: int) -> Path | None:
@@ -45,6 +51,14 @@ def _finished_run(run_dir: Path, data_root: Path, flags: Sequence[str], steps: i
         return None
     command = " ".join(lerobot_train_command(data_root, run_dir, flags, steps=steps, batch_size=batch_size))
     return checkpoint if log.read_text().splitlines()[0] == command else None
+
+
+def _observation_flags(method, obs_type: str, num_points: int) -> tuple[str, ...]:
+    """lerobot-train flags matching the policy to the demos' observations: the point count of the clouds
+    for onestep_flow (whose config refuses a dataset cloud of another size than its own)."""
+    if obs_type == "pointcloud_state" and "--policy.type=onestep_flow" in method.train_flags:
+        return (f"--policy.point_cloud_num_points={num_points}",)
+    return ()
 
 
 def _fresh_dir(path: Path) -> Path:
@@ -135,6 +149,7 @@ def run_success_benchmark(
     size: str = "cpu",
     obs_type: str = "state",
     image_size: int = 84,
+    num_points: int = 512,
     extra_flags: Sequence[str] = (),
     resume: bool = False,
     eval_batch_size: int = 1,
@@ -146,7 +161,8 @@ def run_success_benchmark(
     after every evaluation so that an interrupted benchmark keeps what it measured. Evaluation runs on
     `eval_threads` torch threads, as in `run_demo`. `size` is the model size of every method
     (`methods.SIZES`); `obs_type="pixels_state"` adds a camera of `image_size` pixels to the demos and
-    the policies (the image track), "pointcloud_state" a 512-point cloud (Meta-World only);
+    the policies (the image track), "pointcloud_state" a cloud of `num_points` points (Meta-World only;
+    the policies get `--policy.point_cloud_num_points` to match);
     `extra_flags` go to every lerobot-train run; `episode_length` is each task's horizon unless given.
 
     With `resume`, the evaluations already in `out`/results.json are kept and not rerun, and a run whose
@@ -168,6 +184,7 @@ def run_success_benchmark(
         "size": size,
         "obs_type": obs_type,
         "image_size": image_size if obs_type != "state" else None,
+        "num_points": num_points if obs_type == "pointcloud_state" else None,
         "extra_flags": list(extra_flags),
         "batch_size": batch_size,
         "demos": demos,
@@ -178,13 +195,18 @@ def run_success_benchmark(
         "train_s": {},
     }
     for task in tasks:
-        data_root = prepare_demos(task, out / "data" / task, demos, obs_type, image_size)
+        data_root = prepare_demos(task, out / "data" / task, demos, obs_type, image_size, num_points)
         for run in dict.fromkeys(m.run for m in resolved):
             done = {(r["task"], r["method"]) for r in rows}
             run_methods = [m for m in resolved if m.run == run and (task, m.name) not in done]
             if not run_methods:
                 continue
-            flags = (*run_methods[0].train_flags, *short_run_flags(run_methods[0], steps), *extra_flags)
+            flags = (
+                *run_methods[0].train_flags,
+                *short_run_flags(run_methods[0], steps),
+                *_observation_flags(run_methods[0], obs_type, num_points),
+                *extra_flags,
+            )
             names = ", ".join(m.name for m in run_methods)
             run_dir = out / "train" / task / run
             checkpoint = _finished_run(run_dir, data_root, flags, steps, batch_size) if resume else None

@@ -63,6 +63,7 @@ def generate_demos(
     seed_start: int = 0,
     obs_type: str = "state",
     image_size: int = 96,
+    num_points: int | None = None,
     camera_name: str | None = None,
     max_steps: int | None = None,
     steps_after_success: int | None = None,
@@ -87,8 +88,9 @@ def generate_demos(
         root: Directory of the new dataset; must not exist unless `overwrite`.
         seed_start: First seed tried.
         obs_type: "state", "pixels_state" (adds camera images, stored as PNG frames) or, on Meta-World,
-            "pointcloud_state" (adds `observation.point_cloud`, float32 (512, 3)).
+            "pointcloud_state" (adds `observation.point_cloud`, float32 (num_points, 3)).
         image_size: Side of the camera images.
+        num_points: Points per cloud with "pointcloud_state"; default the env config's (512).
         camera_name: Comma-separated camera names; default the env config's.
         max_steps: Steps allowed for the expert to succeed; default the env's horizon.
         steps_after_success: Frames recorded after the first success; default 5 on Meta-World (which
@@ -118,6 +120,10 @@ def generate_demos(
         env_kwargs["camera_name"] = camera_name
     if max_steps is not None:
         env_kwargs["episode_length"] = max_steps
+    if num_points is not None:
+        if obs_type != "pointcloud_state":
+            raise ValueError(f"num_points={num_points!r} needs obs_type='pointcloud_state', got obs_type={obs_type!r}.")
+        env_kwargs["num_points"] = num_points
     env_cfg = spec.env_config(**env_kwargs)  # validates the arguments, fills in the env's defaults
     max_steps, camera_name = env_cfg.episode_length, env_cfg.camera_name
     if steps_after_success is None:
@@ -178,7 +184,11 @@ def generate_demos(
         "obs_type": obs_type,
         "image_size": image_size if obs_type == "pixels_state" else None,
         "camera_name": camera_name if obs_type == "pixels_state" else None,
-        **({"point_cloud_cameras": env_cfg.point_cloud_cameras} if obs_type == "pointcloud_state" else {}),
+        **(
+            {"point_cloud_cameras": env_cfg.point_cloud_cameras, "num_points": env_cfg.num_points}
+            if obs_type == "pointcloud_state"
+            else {}
+        ),
         "fps": env_cfg.fps,
         "max_steps": max_steps,
         "steps_after_success": steps_after_success,
