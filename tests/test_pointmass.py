@@ -200,9 +200,12 @@ def test_route_label_of_hand_made_trajectories():
     assert route_label(zigzag) == "blend"
 
 
-def test_mode_commitment_is_the_fraction_of_left_or_right():
+def test_mode_commitment_is_the_fraction_on_one_of_the_routes():
     assert mode_commitment(["left", "right", "blend", "left"]) == 0.75
     assert mode_commitment(["blend"]) == 0.0
+    # The wall task's third route counts once the task's routes are given.
+    assert mode_commitment(["left", "over", "blend", "over"]) == 0.25
+    assert mode_commitment(["left", "over", "blend", "over"], ("left", "right", "over")) == 0.75
     with pytest.raises(ValueError):
         mode_commitment([])
 

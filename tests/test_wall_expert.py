@@ -90,3 +90,20 @@ def test_wall_route_label_of_hand_made_trajectories():
 def test_invalid_task_or_route_names_the_value(kwargs, message):
     with pytest.raises(ValueError, match=message):
         MultiRouteWallExpert(**kwargs)
+
+
+def test_wall_task_counts_each_of_its_three_routes_as_committed():
+    from lerobot_onestep.sim.evaluate import multimodal_summary
+    from lerobot_onestep.sim.tasks import get_task
+
+    spec = get_task("reach-wall-v3-multiroute")
+    assert spec.multimodal and set(spec.routes) == set(ROUTES) == {"left", "right", "over"}
+    y = np.linspace(0.6, 0.88, 30)
+    line = np.ones_like(y)
+    episodes = []
+    for x, z in [(-0.1, 0.09), (0.3, 0.09), (0.1, 0.22), (0.1, 0.06)]:  # left, right, over, through the wall
+        states = np.stack([x * line, y, z * line, line], axis=1)  # hand xyz + gripper, as observation.state
+        episodes.append({"states": states.tolist(), "length": len(states)})
+    summary = multimodal_summary(spec, episodes, fps=80)
+    assert summary["route_counts"] == {"blend": 1, "left": 1, "over": 1, "right": 1}
+    assert summary["mode_commitment"] == 0.75

@@ -189,7 +189,7 @@ def multimodal_summary(spec, per_episode: list[dict[str, Any]], fps: float) -> d
         episode.update(spec.episode_metrics(states, fps))
     labels = [e["route"] for e in per_episode]
     return {
-        "mode_commitment": float(mode_commitment(labels)),
+        "mode_commitment": float(mode_commitment(labels, spec.routes)),
         "route_counts": {label: labels.count(label) for label in sorted(set(labels))},
         "mean_jerk": float(np.mean([e["jerk"] for e in per_episode])),
     }

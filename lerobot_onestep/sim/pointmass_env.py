@@ -319,12 +319,13 @@ def route_label(xy: np.ndarray, margin: float = ROUTE_MARGIN) -> str:
     return "blend"
 
 
-def mode_commitment(labels) -> float:
-    """Fraction of route labels that commit to a mode ("left" or "right"; anything else, e.g. "blend", not)."""
+def mode_commitment(labels, routes=ROUTES) -> float:
+    """Fraction of route labels that commit to a mode, i.e. are one of `routes` (the point mass's "left" and
+    "right" by default; the wall task also has "over"); anything else, e.g. "blend", does not."""
     labels = list(labels)
     if not labels:
         raise ValueError("mode_commitment needs at least one label; got none.")
-    return sum(label in ROUTES for label in labels) / len(labels)
+    return sum(label in routes for label in labels) / len(labels)
 
 
 def jerk(xy: np.ndarray, dt: float = DT) -> float:

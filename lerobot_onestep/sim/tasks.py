@@ -87,6 +87,15 @@ class SimTask:
         """Whether the expert picks a route per episode, so that rollouts are scored for mode commitment."""
         return self.suite == "pointmass" or self.expert_class == "MultiRouteWallExpert"
 
+    @property
+    def routes(self) -> tuple[str, ...]:
+        """The expert's routes (multimodal tasks): a rollout on one of them commits to a mode."""
+        if self.suite == "pointmass":
+            from .pointmass_env import ROUTES
+        else:
+            from .wall_expert import ROUTES
+        return ROUTES
+
     def episode_metrics(self, states: Any, fps: float) -> dict[str, Any]:
         """Route label and jerk of one executed episode from its `observation.state` rows (multimodal tasks).
 
