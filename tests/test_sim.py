@@ -278,13 +278,13 @@ def test_pointcloud_observations_reach_the_dataset_and_the_lerobot_batch(tmp_pat
 
 
 def test_benchmark_matches_the_policy_point_count_to_the_demos():
-    from lerobot_onestep.sim.benchmark import _observation_flags
-    from lerobot_onestep.sim.methods import resolve_method
+    from lerobot_onestep.sim.methods import observation_flags, resolve_method
 
     onestep, diffusion = resolve_method("onestep_flow", "bench"), resolve_method("diffusion_ddim10", "bench")
-    assert _observation_flags(onestep, "pointcloud_state", 256) == ("--policy.point_cloud_num_points=256",)
-    assert _observation_flags(onestep, "state", 256) == ()
-    assert _observation_flags(diffusion, "pointcloud_state", 256) == ()
+    assert observation_flags(onestep, "pointcloud_state", 256) == ("--policy.point_cloud_num_points=256",)
+    assert observation_flags(onestep, "state", 256) == ()
+    assert observation_flags(diffusion, "pointcloud_state", 256) == ()
+    assert (onestep.policy_type, diffusion.policy_type) == ("onestep_flow", "diffusion")
 
 
 def test_pointcloud_obs_type_is_metaworld_only_and_validated():

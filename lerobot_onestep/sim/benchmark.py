@@ -18,7 +18,7 @@ import torch
 
 from .demos import generate_demos, read_demo_info
 from .evaluate import DEFAULT_EVAL_SEED_START, evaluate_policy
-from .methods import resolve_method, short_run_flags
+from .methods import observation_flags, resolve_method, short_run_flags
 from .report import markdown_table, write_report
 from .train import lerobot_train_command, train_policy
 
@@ -38,8 +38,10 @@ def prepare_demos(
             return root
     except (FileNotFoundError, KeyError, ValueError):
         pass
-    points = {"num_points": num_points} if obs_type == "pointcloud_state" else {}
-    return generate_demos(task, n_episodes, root, obs_type=obs_type, image_size=image_size, overwrite=True, **points)
+    points = num_points if obs_type == "pointcloud_state" else None
+    return generate_demos(
+        task, n_episodes, root, obs_type=obs_type, image_size=image_size, num_points=points, overwrite=True
+    )
 
 
 def _finished_run(run_dir: Path, data_root: Path, flags: Sequence[str], steps: int, batch_size: int) -> Path | None:
@@ -51,14 +53,6 @@ def _finished_run(run_dir: Path, data_root: Path, flags: Sequence[str], steps: i
         return None
     command = " ".join(lerobot_train_command(data_root, run_dir, flags, steps=steps, batch_size=batch_size))
     return checkpoint if log.read_text().splitlines()[0] == command else None
-
-
-def _observation_flags(method, obs_type: str, num_points: int) -> tuple[str, ...]:
-    """lerobot-train flags matching the policy to the demos' observations: the point count of the clouds
-    for onestep_flow (whose config refuses a dataset cloud of another size than its own)."""
-    if obs_type == "pointcloud_state" and "--policy.type=onestep_flow" in method.train_flags:
-        return (f"--policy.point_cloud_num_points={num_points}",)
-    return ()
 
 
 def _fresh_dir(path: Path) -> Path:
@@ -204,7 +198,7 @@ def run_success_benchmark(
             flags = (
                 *run_methods[0].train_flags,
                 *short_run_flags(run_methods[0], steps),
-                *_observation_flags(run_methods[0], obs_type, num_points),
+                *observation_flags(run_methods[0], obs_type, num_points),
                 *extra_flags,
             )
             names = ", ".join(m.name for m in run_methods)

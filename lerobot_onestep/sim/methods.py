@@ -58,6 +58,14 @@ class Method:
     train_flags: tuple[str, ...]
     num_inference_steps: int
 
+    @property
+    def policy_type(self) -> str | None:
+        """The `--policy.type` its lerobot-train flags ask for ("onestep_flow", "diffusion")."""
+        for flag in self.train_flags:
+            if flag.startswith("--policy.type="):
+                return flag.removeprefix("--policy.type=")
+        return None
+
 
 def resolve_method(name: str, size: str = "cpu") -> Method:
     """The `Method` a benchmark method name stands for (see METHOD_HELP), at model size `size` (SIZES)."""
@@ -122,11 +130,19 @@ def short_run_flags(method: Method, steps: int) -> tuple[str, ...]:
     from 0.84 to 0.94 (50 episodes each). (Its LR schedule is scaled to the run by LeRobot already.)
     diffusion: LeRobot's 500 warm-up steps are capped at 5% of the run; its learning rate is kept.
     """
-    if "--policy.type=onestep_flow" in method.train_flags:
+    if method.policy_type == "onestep_flow":
         flags = [f"--policy.freq_warmup_steps={steps // 5}"]
         if steps < SHORT_RUN_STEPS:
             flags.append(f"--policy.optimizer_lr={SHORT_RUN_LR}")
         return tuple(flags)
-    if "--policy.type=diffusion" in method.train_flags:
+    if method.policy_type == "diffusion":
         return (f"--policy.scheduler_warmup_steps={min(500, steps // 20)}",)
+    return ()
+
+
+def observation_flags(method: Method, obs_type: str, num_points: int) -> tuple[str, ...]:
+    """lerobot-train flags matching the policy to the demos' observations: the point count of the clouds
+    for onestep_flow (whose config refuses a dataset cloud of another size than its own)."""
+    if obs_type == "pointcloud_state" and method.policy_type == "onestep_flow":
+        return (f"--policy.point_cloud_num_points={num_points}",)
     return ()
