@@ -5,21 +5,27 @@ automatically through the discovery module `lerobot_policy_onestep_flow`.
 """
 
 from .configuration_onestep_flow import OneStepFlowConfig
+# Registers the preprocessor's input check, which a saved `policy_preprocessor.json` names: loading one
+# needs it registered (cheap: LeRobot's processors are already imported by the config).
+from .processor_onestep_flow import OneStepFlowInputCheckStep, make_onestep_flow_pre_post_processors
 # Registers --env.type=onestep_metaworld, onestep_so101 and onestep_pointmass (light: no MuJoCo import).
 from .sim import OneStepMetaworldEnvConfig
 
 __version__ = "0.1.0"
-__all__ = ["OneStepFlowConfig", "OneStepMetaworldEnvConfig", "OneStepFlowPolicy", "make_onestep_flow_pre_post_processors", "__version__"]
+__all__ = [
+    "OneStepFlowConfig",
+    "OneStepFlowInputCheckStep",
+    "OneStepMetaworldEnvConfig",
+    "OneStepFlowPolicy",
+    "make_onestep_flow_pre_post_processors",
+    "__version__",
+]
 
 
 def __getattr__(name: str):
-    # The model and processors pull in torchvision; import them only when asked for.
+    # The model pulls in the encoders; import it only when asked for.
     if name == "OneStepFlowPolicy":
         from .modeling_onestep_flow import OneStepFlowPolicy
 
         return OneStepFlowPolicy
-    if name == "make_onestep_flow_pre_post_processors":
-        from .processor_onestep_flow import make_onestep_flow_pre_post_processors
-
-        return make_onestep_flow_pre_post_processors
     raise AttributeError(f"module 'lerobot_onestep' has no attribute {name!r}")
