@@ -19,6 +19,7 @@ from lerobot import __version__ as lerobot_version
 
 from . import __version__ as plugin_version
 from .configuration_onestep_flow import OneStepFlowConfig
+from .pointcloud import OBS_POINT_CLOUD
 
 if TYPE_CHECKING:
     from lerobot.configs.train import TrainPipelineConfig
@@ -260,6 +261,11 @@ def _usage_section(config: OneStepFlowConfig, dataset_meta: LeRobotDatasetMetada
         spec = ", ".join(f"{name}: {{type: opencv, index_or_path: <index>, width: 640, height: 480, fps: 30}}" for name in cameras)
         camera_flag = f'  --robot.cameras="{{ {spec} }}" \\\n'
         camera_note = f" (with the cameras the policy was trained on: {', '.join(f'`{c}`' for c in cameras)})"
+    observation = "".join(
+        f'    "{key}": torch.zeros({", ".join(map(str, ft.shape))}),{_feature_comment(key, ft)}\n'
+        for key, ft in (config.input_features or {}).items()
+    )
+    action_dim = config.action_feature.shape[0] if config.action_feature is not None else "action_dim"
     return f"""
 ## How to use
 
@@ -282,15 +288,23 @@ lerobot-rollout \\
   --duration=60
 ```
 
-Load it in Python:
+Load it in Python (importing `lerobot_onestep` registers the policy with LeRobot; LeRobot's commands
+do it themselves):
 
 ```python
-from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+import torch
+from lerobot.policies.factory import make_pre_post_processors
 
-policy = get_policy_class("onestep_flow").from_pretrained("{repo_id}")  # add revision="..." to pin a version
+from lerobot_onestep import OneStepFlowPolicy
+
+policy = OneStepFlowPolicy.from_pretrained("{repo_id}")  # add revision="..." to pin a version
 preprocess, postprocess = make_pre_post_processors(policy.config, pretrained_path="{repo_id}")
-# observation: a dict of tensors keyed like the training dataset ("observation.state", cameras, ...)
-action = postprocess(policy.select_action(preprocess(observation)))
+
+observation = {{  # keyed like the training dataset; zeros here, the robot's readings in practice
+{observation}    "task": "{task}",
+}}
+policy.reset()  # at the start of every episode
+action = postprocess(policy.select_action(preprocess(observation)))  # (1, {action_dim})
 ```
 
 The weights are read from `model.safetensors` only (never from a pickle) and must match `config.json`
@@ -299,6 +313,15 @@ processors (normalisation statistics) are the `policy_preprocessor*` / `policy_p
 `lerobot-train --policy.push_to_hub=true` uploads after the weights. Set `--policy.num_inference_steps=N`
 (or `policy.config.num_inference_steps = N`) to act with N Euler steps instead of one, for comparisons.
 """
+
+
+def _feature_comment(key: str, ft) -> str:
+    """What a user must know to fill one observation feature of the card's snippet."""
+    if key == OBS_POINT_CLOUD:
+        return "  # xyz (+ rgb) per point, world coordinates"
+    if ft.type.value == "VISUAL":
+        return "  # RGB in [0, 1], channels first"
+    return ""
 
 
 def _citation_section() -> str:

@@ -78,6 +78,38 @@ def state_features():
     }
 
 
+def save_tiny_checkpoint(folder: Path, input_features: dict[str, PolicyFeature] | None = None, seed: int = 0) -> Path:
+    """A `pretrained_model` folder as lerobot-train writes it (config, weights, both processors) for a tiny
+    policy with `observation.state` (4,) and one 32x32 camera unless `input_features` says otherwise."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_onestep import OneStepFlowConfig
+    from lerobot_onestep.modeling_onestep_flow import OneStepFlowPolicy
+
+    input_features = input_features or {
+        "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+        "observation.images.top": PolicyFeature(FeatureType.VISUAL, IMAGE_SHAPE),
+    }
+    output_features = {"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))}
+    torch.manual_seed(seed)
+    config = OneStepFlowConfig(input_features=input_features, output_features=output_features, **TINY_MODEL)
+    stats = {"action": {"min": -torch.ones(ACTION_DIM), "max": torch.ones(ACTION_DIM)}}
+    for key, ft in input_features.items():
+        if ft.type is FeatureType.VISUAL:
+            stats[key] = {"mean": torch.full((ft.shape[0], 1, 1), 0.5), "std": torch.full((ft.shape[0], 1, 1), 0.25)}
+        else:
+            stats[key] = {"min": -torch.ones(ft.shape), "max": torch.ones(ft.shape)}
+    OneStepFlowPolicy(config).save_pretrained(folder)
+    for processor in make_pre_post_processors(config, dataset_stats=stats):
+        processor.save_pretrained(folder)
+    return folder
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    return save_tiny_checkpoint(tmp_path_factory.mktemp("checkpoint") / "pretrained_model")
+
+
 def make_batch(batch_size: int = 8, n_obs: int = 2, horizon: int = 16, with_image: bool = True, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     batch = {

@@ -90,3 +90,64 @@ def test_included_readme_keeps_code_and_rewrites_links_outside_the_site(tmp_path
     assert "[LeRobot](https://github.com/huggingface/lerobot)" in text
     assert "# a shell comment" in text.splitlines()
     assert "is not in this checkout yet" in includes.include(tmp_path, "examples/missing/README.md")
+
+
+# ========= the Python snippets users copy =========
+
+SNIPPET_PAGES = ("README.md", "docs/quickstart.md")
+# The placeholders the snippets load from, replaced by the tiny checkpoint's folder.
+REPO_PLACEHOLDERS = ("<user/policy_repo>", "<hf_user>/<policy_repo_id>")
+
+
+def python_snippets(text: str) -> list[str]:
+    return re.findall(r"^```python\n(.*?)^```", text, flags=re.DOTALL | re.MULTILINE)
+
+
+def run_snippet(snippet: str, checkpoint: Path, cwd: Path) -> subprocess.CompletedProcess:
+    """Run a snippet as a user would paste it: a fresh interpreter, nothing imported beforehand."""
+    code = snippet
+    for placeholder in REPO_PLACEHOLDERS:
+        code = code.replace(placeholder, str(checkpoint))
+    code += "\nprint('SNIPPET-DONE', 'action' in dir() and tuple(action.shape))\n"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONDONTWRITEBYTECODE": "1"}
+    return subprocess.run([sys.executable, "-c", code], cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+
+
+def card_snippets() -> list[str]:
+    from lerobot_onestep.hub import make_model_card
+
+    from conftest import ACTION_DIM, IMAGE_SHAPE, STATE_DIM
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    config = OneStepFlowConfig(
+        input_features={
+            "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+            "observation.images.top": PolicyFeature(FeatureType.VISUAL, IMAGE_SHAPE),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+    )
+    return python_snippets(make_model_card(config, None).text)
+
+
+def test_pages_and_card_have_the_load_snippet():
+    quickstart = python_snippets((ROOT / "docs" / "quickstart.md").read_text())
+    assert any("from_pretrained" in snippet for snippet in quickstart)
+    assert any("from_pretrained" in snippet for snippet in card_snippets())
+
+
+@pytest.mark.parametrize(
+    "source, index",
+    [
+        *[(page, i) for page in SNIPPET_PAGES for i in range(len(python_snippets((ROOT / page).read_text())))],
+        *[("model card", i) for i in range(len(card_snippets()))],
+    ],
+)
+def test_python_snippet_runs_in_a_fresh_interpreter(source, index, tiny_checkpoint, tmp_path):
+    from conftest import ACTION_DIM
+
+    snippets = card_snippets() if source == "model card" else python_snippets((ROOT / source).read_text())
+    proc = run_snippet(snippets[index], tiny_checkpoint, tmp_path)
+    assert proc.returncode == 0, f"{source} snippet {index} failed:\n{snippets[index]}\n{proc.stderr[-4000:]}"
+    assert "SNIPPET-DONE" in proc.stdout
+    if "select_action" in snippets[index]:
+        assert f"SNIPPET-DONE (1, {ACTION_DIM})" in proc.stdout
