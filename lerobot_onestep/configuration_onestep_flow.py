@@ -11,6 +11,7 @@ from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+from .losses import CFM_NEGATIVES, RCAF_ANCHORS, RCAF_FORMS
 from .pointcloud import OBS_POINT_CLOUD, POINT_CLOUD_CHANNELS
 
 CONSISTENCY_TARGETS = ("rcaf", "maniflow")
@@ -105,6 +106,17 @@ class OneStepFlowConfig(PreTrainedConfig):
             the paper reports divergence as rho -> 0, since the target's gain is 1/rho.
         recursive_steps: N, the number of teacher steps in RCAF's recursive tail. Paper: 2.
         residual_clamp: gamma, the bound on the residual correction xi. Paper: 5.0.
+        rcaf_anchor: Velocity of RCAF's anchor step (`losses.rcaf_target`): "data", the sample's OT velocity
+            x1 - x0 (the paper); "model", the EMA teacher's instantaneous velocity v(x_s, t_s, 0), whose
+            fixed point is the flow map instead of a blend of modes; "scheduled", a blend that moves from
+            the data velocity to the model's over `rcaf_anchor_warmup_steps`. See docs/method.md, "Where we
+            depart from the paper".
+        rcaf_form: "residual", the paper's v_long - clamp(xi); "direct", the unit-gain target
+            rho * v_anchor + D_rec / dt with the same fixed point and no v_long call.
+        rcaf_anchor_warmup_steps: Optimizer steps over which a "scheduled" anchor's model share grows
+            linearly from 0 to 1; 0 means the model velocity from the first step. Ignored by the others.
+        rcaf_query_fraction: Share of the consistency part drawn exactly at (t_s, dt) = (0, 1), the only
+            query of 1-NFE inference; the rest keeps dt ~ U[dt_min, 1], t_s ~ U[0, 1 - dt]. 0: the paper.
         freq_weight: lambda_freq, the base weight of the DTFC loss. Paper: 0.2.
         freq_warmup_steps: Optimizer steps of DTFC's linear curriculum alpha_curr = min(1, step /
             freq_warmup_steps). The paper warms up for 200 of 1010 epochs (about 20% of training); our
@@ -113,6 +125,9 @@ class OneStepFlowConfig(PreTrainedConfig):
         mask_sigma: sigma of DTFC's Gaussian timestep mask over normalised band indices. Paper: 0.3.
         cfm_margin: m, the margin of the CFM hinge max(0, m - L_neg). Paper: 0.4.
         cfm_weight: lambda_CFM, the weight of the hinge. Paper: 0.1.
+        cfm_negatives: CFM's negatives (`losses.cfm_terms`): "rolled_target", another sample's x1 - x0 (the
+            paper; its hinge is almost never active, see docs/method.md), or "shared_noise", another
+            sample's action reached from this sample's noise, roll(x1) - x0.
         optimizer_lr: AdamW learning rate. Paper: 5e-5.
         optimizer_betas: AdamW betas.
         optimizer_eps: AdamW epsilon.
@@ -179,12 +194,17 @@ class OneStepFlowConfig(PreTrainedConfig):
     anchor_ratio: float = 0.2
     recursive_steps: int = 2
     residual_clamp: float = 5.0
+    rcaf_anchor: str = "data"
+    rcaf_form: str = "residual"
+    rcaf_anchor_warmup_steps: int = 0
+    rcaf_query_fraction: float = 0.0
     freq_weight: float = 0.2
     freq_warmup_steps: int = 20_000
     focal_alpha: float = 2.0
     mask_sigma: float = 0.3
     cfm_margin: float = 0.4
     cfm_weight: float = 0.1
+    cfm_negatives: str = "rolled_target"
 
     # Training presets.
     optimizer_lr: float = 5e-5
@@ -310,6 +330,19 @@ class OneStepFlowConfig(PreTrainedConfig):
         )
         check("recursive_steps", is_int(self.recursive_steps) and self.recursive_steps >= 1, "an integer >= 1")
         check("residual_clamp", is_real(self.residual_clamp) and self.residual_clamp > 0, "a number > 0")
+        check("rcaf_anchor", self.rcaf_anchor in RCAF_ANCHORS, f"one of {RCAF_ANCHORS}")
+        check("rcaf_form", self.rcaf_form in RCAF_FORMS, f"one of {RCAF_FORMS}")
+        check(
+            "rcaf_anchor_warmup_steps",
+            is_int(self.rcaf_anchor_warmup_steps) and self.rcaf_anchor_warmup_steps >= 0,
+            "an integer >= 0",
+        )
+        check(
+            "rcaf_query_fraction",
+            is_real(self.rcaf_query_fraction) and 0 <= self.rcaf_query_fraction <= 1,
+            "a number in [0, 1]",
+        )
+        check("cfm_negatives", self.cfm_negatives in CFM_NEGATIVES, f"one of {CFM_NEGATIVES}")
         check("freq_weight", is_real(self.freq_weight) and self.freq_weight >= 0, "a number >= 0")
         check("freq_warmup_steps", is_int(self.freq_warmup_steps) and self.freq_warmup_steps >= 0, "an integer >= 0")
         check("focal_alpha", is_real(self.focal_alpha) and self.focal_alpha >= 0, "a number >= 0")

@@ -157,18 +157,27 @@ def flow_matching_loss(v_pred: Tensor, v_target: Tensor, valid: Tensor | None = 
 # ========= RCAF: Recursive Consistent Action Flow ============
 
 
+RCAF_ANCHORS = ("data", "model", "scheduled")
+"""Anchor velocities of `rcaf_target`: the paper's ``v_true``, the teacher's ``teacher(x_s, t_s, 0)``, or a blend."""
+RCAF_FORMS = ("residual", "direct")
+"""Forms of `rcaf_target`: the paper's ``v_long - clamp(xi)`` or the unit-gain ``rho v_anchor + D_rec / span``."""
+
+
 class RCAFTarget(NamedTuple):
     """Output of `rcaf_target` (Algorithm 1), all detached.
 
     Attributes:
         x_start: (B, H, D) OT-path state ``x_s`` at ``t_start`` (Eq. 2), the student's input.
-        v_target: (B, H, D) corrected velocity target ``sg(v_long - xi)``.
-        xi: (B, H, D) clamped directional residual correction of Eq. 5, logged as a diagnostic.
+        v_target: (B, H, D) velocity target (``sg(v_long - xi)`` in the paper's residual form).
+        xi: (B, H, D) clamped directional residual correction of Eq. 5, logged as a diagnostic; None in
+            the direct form, which has no residual.
+        v_anchor: (B, H, D) the velocity the anchor step followed (``v_true`` for the paper's anchor).
     """
 
     x_start: Tensor
     v_target: Tensor
-    xi: Tensor
+    xi: Tensor | None
+    v_anchor: Tensor
 
 
 def rcaf_target(
@@ -181,11 +190,31 @@ def rcaf_target(
     anchor_ratio: float,
     recursive_steps: int,
     residual_clamp: float,
+    anchor: str = "data",
+    form: str = "residual",
+    anchor_weight: float = 1.0,
 ) -> RCAFTarget:
     """Build the RCAF velocity target of Algorithm 1, with ``xi`` from Eq. 5 (eq:xi_combined).
 
-    Without the clamp this is the appendix closed form (Eq. 14), with ``k = 1 / anchor_ratio``:
+    The defaults (``anchor="data"``, ``form="residual"``) are the paper's target. Without the clamp it
+    is the appendix closed form (Eq. 14), with ``k = 1 / anchor_ratio``:
     ``v_target = (1 - k) v_long + k D_rec / span + v_true``.
+
+    Its fixed point (student = teacher, no clamp) is ``v_long span = rho span v_anchor + D_rec``. With the
+    paper's anchor ``v_anchor = v_true = x1 - x0`` the tail starts from a point that carries part of that
+    particular ``x1``, so at the inference query (t_s = 0, span = 1) the regression converges to the
+    average over ``x1`` of the tail's endpoints: a blend of the modes of a multimodal chunk distribution
+    (see ``lerobot_onestep.bench.fixed_point`` and docs/method.md). Variants (not in the paper):
+
+    * ``anchor="model"``: the anchor step follows the teacher's instantaneous velocity
+      ``teacher(x_s, t_s, 0)``, the marginal velocity the flow part trains. The tail then starts from a
+      point that depends on ``x_s`` only, and the fixed point is the flow map itself (up to the
+      anchor step's Euler error).
+    * ``anchor="scheduled"``: ``(1 - anchor_weight) v_true + anchor_weight teacher(x_s, t_s, 0)``; the
+      caller moves ``anchor_weight`` from 0 to 1 over training so a young teacher is not trusted.
+    * ``form="direct"``: ``v_target = rho v_anchor + D_rec / span``, the same fixed point with unit gain
+      and no ``v_long`` call (the residual form's ``(1 - k) v_long`` term has gain ``k - 1`` on the
+      teacher's own long-span error).
 
     Args:
         teacher: EMA teacher velocity field ``v(x, t, dt)``; only called under ``torch.no_grad``.
@@ -193,12 +222,16 @@ def rcaf_target(
         x1: (B, H, D) expert action chunk.
         t_start: (B,) start time ``t_s``.
         span: (B,) span ``Delta t`` with ``span > 0`` and ``t_start + span <= 1``.
-        anchor_ratio: rho in (0, 1): the fraction of the span covered by the OT anchor step.
+        anchor_ratio: rho in (0, 1): the fraction of the span covered by the anchor step.
         recursive_steps: N >= 1: teacher sub-steps over the rest of the span.
-        residual_clamp: gamma > 0: elementwise bound on ``|xi|``.
+        residual_clamp: gamma > 0: elementwise bound on ``|xi|`` (residual form only).
+        anchor: one of `RCAF_ANCHORS` (default "data", the paper).
+        form: one of `RCAF_FORMS` (default "residual", the paper).
+        anchor_weight: lambda in [0, 1], the model velocity's share of a "scheduled" anchor; ignored
+            by the other anchors.
 
     Returns:
-        RCAFTarget(x_start, v_target, xi), all detached.
+        RCAFTarget(x_start, v_target, xi, v_anchor), all detached.
     """
     if not 0.0 < anchor_ratio < 1.0:
         raise ValueError(f"anchor_ratio must be in (0, 1) (exclusive), got {anchor_ratio}")
@@ -206,6 +239,12 @@ def rcaf_target(
         raise ValueError(f"recursive_steps must be an int >= 1, got {recursive_steps!r}")
     if not residual_clamp > 0.0:
         raise ValueError(f"residual_clamp must be > 0, got {residual_clamp}")
+    if anchor not in RCAF_ANCHORS:
+        raise ValueError(f"anchor must be one of {RCAF_ANCHORS}, got {anchor!r}")
+    if form not in RCAF_FORMS:
+        raise ValueError(f"form must be one of {RCAF_FORMS}, got {form!r}")
+    if not 0.0 <= anchor_weight <= 1.0:
+        raise ValueError(f"anchor_weight must be in [0, 1], got {anchor_weight}")
     _check_action_pair("x0", x0, "x1", x1)
     _check_times("t_start", t_start, x0.shape[0])
     _check_times("span", span, x0.shape[0])
@@ -225,13 +264,18 @@ def rcaf_target(
         v_true = x1 - x0
         t_end = t_start + span
 
-        # 1. Teacher long-term prediction over the whole span.
-        v_long = teacher(x_start, t_start, span)
+        # 1. Teacher long-term prediction over the whole span (the residual form only).
+        v_long = teacher(x_start, t_start, span) if form == "residual" else None
 
-        # 2. Anchor step: follow the OT velocity exactly for rho * span.
+        # 2. Anchor step: follow the anchor velocity (the paper: the OT velocity) for rho * span.
+        if anchor == "data" or (anchor == "scheduled" and anchor_weight == 0.0):
+            v_anchor = v_true
+        else:
+            v_model = teacher(x_start, t_start, torch.zeros_like(span))
+            v_anchor = v_model if anchor == "model" else torch.lerp(v_true, v_model, anchor_weight)
         dt_anchor = anchor_ratio * span
         t_1 = t_start + dt_anchor
-        x_curr = x_start + v_true * _per_sample(dt_anchor, x0)
+        x_curr = x_start + v_anchor * _per_sample(dt_anchor, x0)
 
         # 3. Teacher N-step recursive tail over [t_1, t_end].
         dt_sub = (t_end - t_1) / recursive_steps
@@ -243,12 +287,18 @@ def rcaf_target(
             d_rec = d_rec + step
             x_curr = x_curr + step
 
-        # 4. Residual correction xi (Eq. 5) and the stop-gradient target.
-        v_est = (v_long * dt - d_rec) / _per_sample(dt_anchor, x0)
-        xi = torch.clamp(v_est - v_true, -residual_clamp, residual_clamp)
-        v_target = v_long - xi
+        # 4. The target: the paper's residual correction xi (Eq. 5), or the direct unit-gain form.
+        if form == "residual":
+            v_est = (v_long * dt - d_rec) / _per_sample(dt_anchor, x0)
+            xi = torch.clamp(v_est - v_anchor, -residual_clamp, residual_clamp)
+            v_target = v_long - xi
+        else:
+            xi = None
+            v_target = anchor_ratio * v_anchor + d_rec / dt
 
-    return RCAFTarget(x_start.detach(), v_target.detach(), xi.detach())
+    return RCAFTarget(
+        x_start.detach(), v_target.detach(), None if xi is None else xi.detach(), v_anchor.detach()
+    )
 
 
 def rcaf_loss(v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None) -> Tensor:
@@ -374,21 +424,47 @@ def spectral_relative_error(
 # ========= CFM: Contrastive Flow Matching ============
 
 
-def cfm_terms(v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None) -> tuple[Tensor, Tensor]:
+CFM_NEGATIVES = ("rolled_target", "shared_noise")
+"""Negatives of `cfm_terms`: the paper's rolled targets, or the other samples' actions from this noise."""
+
+
+def cfm_terms(
+    v_pred: Tensor,
+    v_target: Tensor,
+    valid: Tensor | None = None,
+    *,
+    negatives: str = "rolled_target",
+    noise: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
     """Per-sample positive and negative distances of Eq. 11 (eq:loss_cfm), steps 1-3 of Algorithm 3.
 
-    ``L_pos = masked_mean((v_pred - v_target)^2)`` and
-    ``L_neg = masked_mean((v_pred - roll(v_target, 1, dim=0))^2)``: sample ``i`` is pushed away
-    from the target of sample ``i - 1`` (in-batch cyclic negatives). For ``L_neg`` a step counts
-    only when it is real in both the sample and its negative, since a padded target step is not
-    an action of the other scene.
+    ``L_pos = masked_mean((v_pred - v_target)^2)`` and ``L_neg = masked_mean((v_pred - v_neg)^2)``.
+    With the paper's ``negatives="rolled_target"``, ``v_neg = roll(v_target, 1, dim=0)``: sample ``i`` is
+    pushed away from the target of sample ``i - 1`` (in-batch cyclic negatives). That target starts
+    from another, independent noise draw, so ``L_neg`` stays at about 1 per element or more whatever
+    the network does, and the paper's margin 0.4 almost never engages the hinge (docs/method.md).
+
+    ``negatives="shared_noise"`` (not in the paper) keeps the sample's own noise ``x0`` (``noise``) and
+    swaps in the other sample's action: ``v_neg = roll(x1, 1, dim=0) - x0`` with ``x1 = v_target +
+    noise``. Then ``L_neg - L_pos`` measures how far apart the two scenes' actions are, and the hinge
+    acts on pairs whose actions are closer than the margin. For ``L_neg`` a step counts only when it
+    is real in both the sample and its negative, since a padded target step is not an action of the
+    other scene.
 
     Returns:
         (L_pos, L_neg), each of shape (B,).
     """
     _check_action_pair("v_pred", v_pred, "v_target", v_target)
     _check_valid(valid, v_pred)
-    v_neg = v_target.roll(1, dims=0)
+    if negatives not in CFM_NEGATIVES:
+        raise ValueError(f"negatives must be one of {CFM_NEGATIVES}, got {negatives!r}")
+    if negatives == "shared_noise":
+        if noise is None:
+            raise ValueError("negatives='shared_noise' needs the flow part's noise x0 (noise=...)")
+        _check_action_pair("v_pred", v_pred, "noise", noise)
+        v_neg = (v_target + noise).roll(1, dims=0) - noise
+    else:
+        v_neg = v_target.roll(1, dims=0)
     if valid is None:
         valid_neg = None
     else:
@@ -406,6 +482,8 @@ def cfm_loss(
     margin: float,
     weight: float,
     valid: Tensor | None = None,
+    negatives: str = "rolled_target",
+    noise: Tensor | None = None,
 ) -> Tensor:
     """Contrastive Flow Matching loss, Eq. 11 (eq:loss_cfm) / Algorithm 3.
 
@@ -417,6 +495,8 @@ def cfm_loss(
         margin: m >= 0, hinge margin on the negative distance.
         weight: lambda_CFM >= 0, weight of the repulsive term.
         valid: optional (B, H) mask of real horizon steps.
+        negatives: "rolled_target" (the paper) or "shared_noise" (see `cfm_terms`).
+        noise: (B, H, D) the noise ``x0`` of the flow part; needed by "shared_noise".
 
     Returns:
         Scalar loss.
@@ -431,7 +511,7 @@ def cfm_loss(
         raise ValueError(
             f"batch size of the flow part must be >= 2 for in-batch negatives, got {v_pred.shape[0]}"
         )
-    l_pos, l_neg = cfm_terms(v_pred, v_target, valid)
+    l_pos, l_neg = cfm_terms(v_pred, v_target, valid, negatives=negatives, noise=noise)
     return (l_pos + weight * F.relu(margin - l_neg)).mean()
 
 

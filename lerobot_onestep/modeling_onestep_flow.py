@@ -191,6 +191,12 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         generator.manual_seed((int(self.noise_seed.item()) + 1_000_003 * step + 7919 * rank) % 2**63)
         return generator
 
+    def anchor_weight(self) -> float:
+        """The model velocity's share of a "scheduled" RCAF anchor: min(1, step / rcaf_anchor_warmup_steps)."""
+        if self.config.rcaf_anchor_warmup_steps == 0:
+            return 1.0
+        return min(1.0, int(self.optimizer_step.item()) / self.config.rcaf_anchor_warmup_steps)
+
     def curriculum_alpha(self) -> float:
         """DTFC curriculum alpha_curr = min(1, step / freq_warmup_steps) in optimizer steps."""
         if self.config.freq_warmup_steps == 0:
@@ -400,7 +406,12 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             if cfg.consistency_target == "rcaf":
                 span = cfg.dt_min + (1 - cfg.dt_min) * torch.rand(n_cons, generator=gen, device=device)
                 t_s = (1 - span) * torch.rand(n_cons, generator=gen, device=device)
-                x_s, v_target_c, xi = losses.rcaf_target(
+                # Query coverage: a share of the part sits exactly at (t_s, span) = (0, 1), the only point
+                # 1-NFE inference queries (uniform spans and starts reach it with probability 0).
+                at_query = torch.rand(n_cons, generator=gen, device=device) < cfg.rcaf_query_fraction
+                span = torch.where(at_query, torch.ones_like(span), span)
+                t_s = torch.where(at_query, torch.zeros_like(t_s), t_s)
+                rcaf = losses.rcaf_target(
                     teacher,
                     x0_c,
                     x1_c,
@@ -409,10 +420,22 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                     anchor_ratio=cfg.anchor_ratio,
                     recursive_steps=cfg.recursive_steps,
                     residual_clamp=cfg.residual_clamp,
+                    anchor=cfg.rcaf_anchor,
+                    form=cfg.rcaf_form,
+                    anchor_weight=self.anchor_weight(),
                 )
-                xi_abs = xi.abs()
-                info["rcaf_xi_max"] = xi_abs.max().item()
-                info["rcaf_xi_clamped_frac"] = (xi_abs >= cfg.residual_clamp).float().mean().item()
+                x_s, v_target_c = rcaf.x_start, rcaf.v_target
+                if rcaf.xi is not None:
+                    xi_abs = rcaf.xi.abs()
+                    info["rcaf_xi_max"] = xi_abs.max().item()
+                    info["rcaf_xi_clamped_frac"] = (xi_abs >= cfg.residual_clamp).float().mean().item()
+                if cfg.rcaf_anchor != "data":
+                    # How far the teacher's marginal velocity is from the sample's own OT velocity: the
+                    # part of x1 the paper's anchor would have carried into the tail.
+                    gap = (rcaf.v_anchor - (x1_c - x0_c)).square().mean().sqrt()
+                    info["rcaf_anchor_gap_rms"] = gap.item()
+                    info["rcaf_anchor_weight"] = self.anchor_weight()
+                info["rcaf_target_rms"] = v_target_c.square().mean().sqrt().item()
             else:
                 grid = torch.tensor(MANIFLOW_TIME_GRID, device=device)
                 t_s = grid[torch.randint(len(grid), (n_cons,), generator=gen, device=device)]
@@ -428,9 +451,12 @@ class OneStepFlowPolicy(PreTrainedPolicy):
 
         # 6. Losses (Eq. 12): L_RCAF + L_CFM + lambda_freq * alpha_curr * L_DTFC.
         if use_cfm:
-            loss_flow = losses.cfm_loss(v_a, v_true_f, margin=cfg.cfm_margin, weight=cfg.cfm_weight, valid=valid_f)
+            negatives = {"negatives": cfg.cfm_negatives, "noise": x0_f}
+            loss_flow = losses.cfm_loss(
+                v_a, v_true_f, margin=cfg.cfm_margin, weight=cfg.cfm_weight, valid=valid_f, **negatives
+            )
             with torch.no_grad():
-                l_pos, l_neg = losses.cfm_terms(v_a, v_true_f, valid=valid_f)
+                l_pos, l_neg = losses.cfm_terms(v_a, v_true_f, valid=valid_f, **negatives)
             info["cfm_l_neg_mean"] = l_neg.mean().item()
             info["cfm_hinge_active_frac"] = (l_neg < cfg.cfm_margin).float().mean().item()
         else:

@@ -547,3 +547,151 @@ def test_maniflow_target_carries_no_gradient_and_validates_times() -> None:
         maniflow_target(lambda x, t, dt: x, x0, x1, torch.tensor([0.0, 1.0], dtype=DTYPE), dt)
     with pytest.raises(ValueError, match="dt"):
         maniflow_target(lambda x, t, dt: x, x0, x1, torch.tensor([0.0, 0.5], dtype=DTYPE), -dt)
+
+
+# ========= RCAF target variants (beyond the paper) ============
+
+
+def _counting(teacher):
+    calls = []
+
+    def wrapped(x: Tensor, t: Tensor, dt: Tensor) -> Tensor:
+        calls.append(dt.clone())
+        return teacher(x, t, dt)
+
+    return wrapped, calls
+
+
+def _variant_case():
+    x0, x1 = _randn(3, 4, 2, seed=20), _randn(3, 4, 2, seed=21)
+    t_start = torch.tensor([0.0, 0.2, 0.1], dtype=DTYPE)
+    span = torch.tensor([1.0, 0.5, 0.7], dtype=DTYPE)
+    return x0, x1, t_start, span
+
+
+def _reference_variant(teacher, x0, x1, t_start, span, rho, n_steps, v_anchor, form, gamma=1e6):
+    """Algorithm 1 written out per sample with a given anchor velocity."""
+    out = []
+    for i in range(x0.shape[0]):
+        ts, dt = float(t_start[i]), float(span[i])
+        xs = (1 - ts) * x0[i : i + 1] + ts * x1[i : i + 1]
+        x = xs + rho * dt * v_anchor[i : i + 1]
+        t, h, d_rec = ts + rho * dt, (1 - rho) * dt / n_steps, torch.zeros_like(xs)
+        for _ in range(n_steps):
+            step = teacher(x, torch.tensor([t], dtype=DTYPE), torch.tensor([h], dtype=DTYPE)) * h
+            d_rec, x, t = d_rec + step, x + step, t + h
+        if form == "direct":
+            out.append(rho * v_anchor[i : i + 1] + d_rec / dt)
+        else:
+            v_long = teacher(xs, torch.tensor([ts], dtype=DTYPE), torch.tensor([dt], dtype=DTYPE))
+            xi = torch.clamp((v_long * dt - d_rec) / (rho * dt) - v_anchor[i : i + 1], -gamma, gamma)
+            out.append(v_long - xi)
+    return torch.cat(out)
+
+
+def test_rcaf_defaults_are_the_papers_data_anchor_and_residual_form() -> None:
+    x0, x1, t_start, span = _variant_case()
+    args = {"anchor_ratio": 0.2, "recursive_steps": 2, "residual_clamp": 5.0}
+    default = rcaf_target(_curved_teacher, x0, x1, t_start, span, **args)
+    explicit = rcaf_target(_curved_teacher, x0, x1, t_start, span, anchor="data", form="residual", **args)
+    for a, b in zip(default, explicit, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    torch.testing.assert_close(default.v_anchor, x1 - x0)
+
+
+@pytest.mark.parametrize("form", ["residual", "direct"])
+def test_rcaf_model_anchor_follows_the_teachers_instantaneous_velocity(form: str) -> None:
+    x0, x1, t_start, span = _variant_case()
+    rho, n_steps = 0.25, 3
+    teacher, calls = _counting(_curved_teacher)
+    out = rcaf_target(
+        teacher, x0, x1, t_start, span,
+        anchor_ratio=rho, recursive_steps=n_steps, residual_clamp=1e6, anchor="model", form=form,
+    )
+    x_s = (1 - t_start[:, None, None]) * x0 + t_start[:, None, None] * x1
+    v_model = _curved_teacher(x_s, t_start, torch.zeros_like(span))
+    torch.testing.assert_close(out.v_anchor, v_model, rtol=0, atol=1e-12)
+    expected = _reference_variant(_curved_teacher, x0, x1, t_start, span, rho, n_steps, v_model, form)
+    torch.testing.assert_close(out.v_target, expected, rtol=0, atol=1e-10)
+    # One dt = 0 call for the anchor, N tail calls, and v_long in the residual form only.
+    assert sum(bool((dt == 0).all()) for dt in calls) == 1
+    assert len(calls) == 1 + n_steps + (form == "residual")
+    assert (out.xi is None) == (form == "direct")
+
+
+def test_rcaf_direct_form_with_the_data_anchor_needs_no_long_span_call() -> None:
+    x0, x1, t_start, span = _variant_case()
+    teacher, calls = _counting(_curved_teacher)
+    out = rcaf_target(
+        teacher, x0, x1, t_start, span, anchor_ratio=0.2, recursive_steps=2, residual_clamp=5.0, form="direct"
+    )
+    assert len(calls) == 2
+    expected = _reference_variant(_curved_teacher, x0, x1, t_start, span, 0.2, 2, x1 - x0, "direct")
+    torch.testing.assert_close(out.v_target, expected, rtol=0, atol=1e-10)
+
+
+def test_rcaf_direct_and_unclamped_residual_forms_share_the_fixed_point() -> None:
+    # For a teacher that is self-consistent (v_long dt = rho dt v_anchor + D_rec), both forms return v_long.
+    x0, x1, t_start, span = _variant_case()
+    c = _randn(3, 4, 2, seed=22)
+
+    def constant(x: Tensor, t: Tensor, dt: Tensor) -> Tensor:
+        return c.expand_as(x) if x.shape[0] == c.shape[0] else c[: x.shape[0]]
+
+    for form in ("residual", "direct"):
+        out = rcaf_target(
+            constant, x0, x1, t_start, span,
+            anchor_ratio=0.2, recursive_steps=2, residual_clamp=1e6, anchor="model", form=form,
+        )
+        torch.testing.assert_close(out.v_target, c, rtol=0, atol=1e-12)
+
+
+def test_rcaf_scheduled_anchor_interpolates_data_and_model() -> None:
+    x0, x1, t_start, span = _variant_case()
+    args = {"anchor_ratio": 0.2, "recursive_steps": 2, "residual_clamp": 5.0, "form": "direct"}
+    data = rcaf_target(_curved_teacher, x0, x1, t_start, span, **args)
+    model = rcaf_target(_curved_teacher, x0, x1, t_start, span, anchor="model", **args)
+    at0 = rcaf_target(_curved_teacher, x0, x1, t_start, span, anchor="scheduled", anchor_weight=0.0, **args)
+    at1 = rcaf_target(_curved_teacher, x0, x1, t_start, span, anchor="scheduled", anchor_weight=1.0, **args)
+    half = rcaf_target(_curved_teacher, x0, x1, t_start, span, anchor="scheduled", anchor_weight=0.5, **args)
+    torch.testing.assert_close(at0.v_target, data.v_target, rtol=0, atol=0)
+    torch.testing.assert_close(at1.v_target, model.v_target, rtol=0, atol=1e-12)
+    torch.testing.assert_close(half.v_anchor, 0.5 * (data.v_anchor + model.v_anchor), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [({"anchor": "teacher"}, "anchor"), ({"form": "closed"}, "form"), ({"anchor_weight": 1.5}, "anchor_weight")],
+)
+def test_rcaf_target_rejects_unknown_variants(kwargs: dict, name: str) -> None:
+    x = _randn(2, 3, 2)
+    t = torch.tensor([0.1, 0.2], dtype=DTYPE)
+    with pytest.raises(ValueError, match=name):
+        rcaf_target(
+            lambda x, t, dt: x, x, x, t, t, anchor_ratio=0.2, recursive_steps=2, residual_clamp=5.0, **kwargs
+        )
+
+
+# ========= CFM negatives that share the noise (beyond the paper) ============
+
+
+def test_cfm_shared_noise_negatives_are_other_actions_from_the_same_noise() -> None:
+    v_pred, x0, x1 = _randn(4, 3, 2, seed=30), _randn(4, 3, 2, seed=31), _randn(4, 3, 2, seed=32)
+    v_target = x1 - x0
+    l_pos, l_neg = cfm_terms(v_pred, v_target, negatives="shared_noise", noise=x0)
+    expected_neg = (v_pred - (x1.roll(1, dims=0) - x0)).square().mean(dim=(1, 2))
+    torch.testing.assert_close(l_pos, (v_pred - v_target).square().mean(dim=(1, 2)))
+    torch.testing.assert_close(l_neg, expected_neg)
+    # With a perfect prediction, L_neg is exactly the squared distance between the two actions.
+    _, l_neg_exact = cfm_terms(v_target, v_target, negatives="shared_noise", noise=x0)
+    torch.testing.assert_close(l_neg_exact, (x1 - x1.roll(1, dims=0)).square().mean(dim=(1, 2)))
+    loss = cfm_loss(v_pred, v_target, margin=10.0, weight=0.5, negatives="shared_noise", noise=x0)
+    torch.testing.assert_close(loss, (l_pos + 0.5 * F.relu(10.0 - l_neg)).mean())
+
+
+def test_cfm_shared_noise_needs_the_noise_and_a_known_name() -> None:
+    v = _randn(4, 3, 2)
+    with pytest.raises(ValueError, match="noise"):
+        cfm_terms(v, v, negatives="shared_noise")
+    with pytest.raises(ValueError, match="negatives"):
+        cfm_terms(v, v, negatives="random")
