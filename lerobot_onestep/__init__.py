@@ -4,12 +4,16 @@ Importing this package registers `onestep_flow` with LeRobot's policy registry. 
 automatically through the discovery module `lerobot_policy_onestep_flow`.
 """
 
+from . import torchcodec_notice
 from .configuration_onestep_flow import OneStepFlowConfig
 # Registers the preprocessor's input check, which a saved `policy_preprocessor.json` names: loading one
 # needs it registered (cheap: LeRobot's processors are already imported by the config).
 from .processor_onestep_flow import OneStepFlowInputCheckStep, make_onestep_flow_pre_post_processors
 # Registers --env.type=onestep_metaworld, onestep_so101 and onestep_pointmass (light: no MuJoCo import).
 from .sim import OneStepMetaworldEnvConfig
+
+# LeRobot's torchcodec warning (an ~80-line traceback without a system FFmpeg) becomes one line.
+torchcodec_notice.install()
 
 __version__ = "0.1.0"
 __all__ = [
