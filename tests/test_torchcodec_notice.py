@@ -42,7 +42,7 @@ def test_a_process_that_loads_the_plugin_prints_no_torchcodec_traceback(tmp_path
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "Traceback" not in proc.stderr and "libavutil" not in proc.stderr
+    assert "Traceback" not in proc.stderr and "cannot open shared object file" not in proc.stderr
     backend = proc.stdout.split()[0]
     # Without a loadable FFmpeg (pyav) the notice is printed once; with one there is nothing to explain.
     assert proc.stderr.count(NOTICE) == (1 if backend == "pyav" else 0)
