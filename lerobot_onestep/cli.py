@@ -40,6 +40,12 @@ def _add_demo_parser(subparsers) -> None:
     p.add_argument("--episodes-train", type=int, help=with_defaults("demonstration episodes", "episodes_train"))
     p.add_argument("--episodes-eval", type=int, help=with_defaults("evaluation episodes per NFE", "episodes_eval"))
     p.add_argument("--fast", action="store_true", help="a few-minute smoke run with smaller defaults")
+    p.add_argument(
+        "--retrain",
+        action="store_true",
+        help="train anew even when --out holds a finished run of the same command (the old run is moved "
+        "aside to train/onestep_flow.<timestamp>, never deleted)",
+    )
     p.add_argument("--batch-size", type=int, default=64, help="training batch size (default 64)")
     p.add_argument("--episode-length", type=int, default=200, help="evaluation steps before failure (default 200)")
     p.add_argument("--nfe", default="1,10", help="comma-separated NFE to evaluate at (default 1,10)")
@@ -56,7 +62,10 @@ def _add_bench_parser(subparsers) -> None:
     from .sim.methods import METHOD_HELP
     from .sim.tasks import TASK_HELP
 
-    bench = subparsers.add_parser("bench", help="benchmarks: success (Meta-World) or latency")
+    bench = subparsers.add_parser(
+        "bench",
+        help="benchmarks: success (Meta-World, SO-101, point mass), figures (point-mass pictures) or latency",
+    )
     kinds = bench.add_subparsers(dest="bench", required=True)
 
     s = kinds.add_parser(
@@ -174,6 +183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             episode_length=args.episode_length,
             nfe=nfe,
             policy_args=args.policy_arg,
+            retrain=args.retrain,
         )
         return 0
 

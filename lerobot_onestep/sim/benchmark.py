@@ -55,12 +55,32 @@ def _finished_run(run_dir: Path, data_root: Path, flags: Sequence[str], steps: i
     return checkpoint if log.read_text().splitlines()[0] == command else None
 
 
-def _fresh_dir(path: Path) -> Path:
-    """`path` with any previous run there (and its log) removed, as lerobot-train needs."""
+def _fresh_dir(path: Path, keep: bool = False) -> Path | None:
+    """Make room at `path` for a new lerobot-train run (which refuses an existing output_dir).
+
+    By default a previous run there and its log are deleted, and `path` is returned. With `keep`, they
+    are moved aside to `<path>.<YYYYmmdd-HHMMSS>` (and `.log`), and that new location is returned (None
+    when there was nothing to move).
+    """
+    log = path.with_name(path.name + ".log")
+    if not keep:
+        if path.exists():
+            shutil.rmtree(path)
+        log.unlink(missing_ok=True)
+        return path
+    if not path.exists() and not log.exists():
+        return None
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime((path if path.exists() else log).stat().st_mtime))
+    kept = path.with_name(f"{path.name}.{stamp}")
+    n = 1
+    while kept.exists() or kept.with_name(kept.name + ".log").exists():
+        n += 1
+        kept = path.with_name(f"{path.name}.{stamp}-{n}")
     if path.exists():
-        shutil.rmtree(path)
-    path.with_name(path.name + ".log").unlink(missing_ok=True)
-    return path
+        path.rename(kept)
+    if log.exists():
+        log.rename(kept.with_name(kept.name + ".log"))
+    return kept
 
 
 def run_demo(
@@ -76,6 +96,7 @@ def run_demo(
     policy_args: Sequence[str] = (),
     seed_start: int = DEFAULT_EVAL_SEED_START,
     eval_threads: int = 1,
+    retrain: bool = False,
 ) -> dict[str, Any]:
     """Demonstrations -> lerobot-train onestep_flow at CPU size -> evaluation at each NFE -> report.
 
@@ -83,6 +104,11 @@ def run_demo(
     its .log), and `out`/results.json, results.md, success.png. Returns the results dict. Evaluation
     runs on `eval_threads` torch threads: a batch-1 chunk gains nothing from more, and two threads on
     two busy cores slow it down many times.
+
+    A rerun never deletes a training run. It reuses the demonstrations and the finished training run
+    when they match (same task and episodes; the same lerobot-train command on demos no newer than the
+    checkpoint) unless `retrain`; otherwise the previous run is moved aside to
+    `out`/train/onestep_flow.<timestamp> (see `_fresh_dir`). The report files are rewritten.
     """
     out = Path(out)
     torch.set_num_threads(eval_threads)
@@ -93,10 +119,30 @@ def run_demo(
 
     method = resolve_method("onestep_flow")
     flags = (*method.train_flags, *short_run_flags(method, steps), *policy_args)
-    print(f"Training onestep_flow with lerobot-train for {steps} steps (batch {batch_size}) ...", flush=True)
     t = time.perf_counter()
-    run_dir = _fresh_dir(out / "train" / "onestep_flow")
-    checkpoint = train_policy(data_root, run_dir, flags, steps=steps, batch_size=batch_size)
+    from .demos import DEMO_INFO_FILE
+
+    # Reuse a run that finished with this very command on these demonstrations (not regenerated since).
+    run_dir = out / "train" / "onestep_flow"
+    checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
+    log = run_dir.with_name(run_dir.name + ".log")
+    command = " ".join(lerobot_train_command(data_root, run_dir, flags, steps=steps, batch_size=batch_size))
+    reuse = (
+        not retrain
+        and (checkpoint / "config.json").exists()
+        and log.exists()
+        and log.read_text().splitlines()[:1] == [command]
+        and (data_root / DEMO_INFO_FILE).stat().st_mtime <= (checkpoint / "config.json").stat().st_mtime
+    )
+    if reuse:
+        print(f"Reusing the finished training run {run_dir} (same demos and lerobot-train command; "
+              "--retrain trains anew and keeps it).", flush=True)
+    else:
+        kept = _fresh_dir(run_dir, keep=True)
+        if kept is not None:
+            print(f"Kept the previous training run: moved it to {kept} (and its .log).", flush=True)
+        print(f"Training onestep_flow with lerobot-train for {steps} steps (batch {batch_size}) ...", flush=True)
+        checkpoint = train_policy(data_root, run_dir, flags, steps=steps, batch_size=batch_size)
     timings["train_s"] = time.perf_counter() - t
 
     rows = []
