@@ -104,6 +104,11 @@ def _add_bench_parser(subparsers) -> None:
         help="keep the evaluations in --out/results.json and reuse finished lerobot-train runs of the same command",
     )
     s.add_argument(
+        "--eval-at",
+        help="learning curves: comma-separated training steps at which to evaluate each run, e.g. "
+        "1000,3000,10000 (one run of --steps steps, paused at each; default: --steps only)",
+    )
+    s.add_argument(
         "--eval-batch-size",
         type=int,
         default=1,
@@ -201,6 +206,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 get_task(task).env_config(obs_type=args.obs_type)
         except ValueError as err:
             parser.error(str(err))
+        eval_at = None
+        if args.eval_at:
+            try:
+                eval_at = [int(n) for n in args.eval_at.split(",") if n.strip()]
+            except ValueError:
+                parser.error(f"--eval-at must be comma-separated integers; got {args.eval_at!r}")
+            if not eval_at or min(eval_at) < 1 or max(eval_at) > args.steps:
+                parser.error(f"--eval-at steps must lie in [1, --steps={args.steps}]; got {args.eval_at!r}")
         run_success_benchmark(
             args.tasks,
             methods,
@@ -217,6 +230,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             extra_flags=args.train_arg,
             resume=args.resume,
             eval_batch_size=_positive(parser, "--eval-batch-size", args.eval_batch_size),
+            eval_at=eval_at,
         )
         return 0
 

@@ -171,13 +171,18 @@ def test_resumed_benchmark_reuses_finished_runs_and_evaluations(monkeypatch, tmp
 
     calls = {"train": [], "eval": []}
 
-    def fake_train(data_root, run_dir, flags, *, steps, batch_size):
-        checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
+    def fake_train(data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume):
+        checkpoint = run_dir / "checkpoints" / f"{stop_at:06d}" / "pretrained_model"
+        if resume and checkpoint.exists():
+            return checkpoint
         checkpoint.mkdir(parents=True)
         (checkpoint / "config.json").write_text("{}")
-        command = benchmark.lerobot_train_command(data_root, run_dir, flags, steps=steps, batch_size=batch_size)
-        run_dir.with_name(run_dir.name + ".log").write_text(" ".join(command) + "\nstep:1K\n")
-        calls["train"].append(run_dir.name)
+        if not resume:
+            command = benchmark.lerobot_train_command(
+                data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq
+            )
+            run_dir.with_name(run_dir.name + ".log").write_text(" ".join(command) + "\nstep:1K\n")
+        calls["train"].append((run_dir.name, stop_at, resume))
         return checkpoint
 
     def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, episode_length, batch_size):
@@ -191,15 +196,65 @@ def test_resumed_benchmark_reuses_finished_runs_and_evaluations(monkeypatch, tmp
     monkeypatch.setattr(benchmark, "evaluate_policy", fake_eval)
     kwargs = {"steps": 5, "episodes": 4, "demos": 2, "size": "bench", "eval_batch_size": 2}
     benchmark.run_success_benchmark(["push-v3"], ["fm10", "fm1"], tmp_path, **kwargs)
-    assert calls == {"train": ["fm"], "eval": [("push-v3", 10, 2), ("push-v3", 1, 2)]}
+    assert calls == {"train": [("fm", 5, False)], "eval": [("push-v3", 10, 2), ("push-v3", 1, 2)]}
 
     calls = {"train": [], "eval": []}
     rows = benchmark.run_success_benchmark(["push-v3"], ["fm10", "fm1", "onestep_flow"], tmp_path, resume=True, **kwargs)
-    assert calls == {"train": ["onestep_flow"], "eval": [("push-v3", 1, 2)]}  # fm: trained and evaluated already
+    # fm: trained and evaluated already
+    assert calls == {"train": [("onestep_flow", 5, False)], "eval": [("push-v3", 1, 2)]}
     assert [r["method"] for r in rows] == ["fm10", "fm1", "onestep_flow"]
 
     # Another command line (here: more steps) is a different run: trained again, not reused.
     (tmp_path / "results.json").unlink()
     calls = {"train": [], "eval": []}
     benchmark.run_success_benchmark(["push-v3"], ["fm1"], tmp_path, resume=True, **{**kwargs, "steps": 6})
-    assert calls["train"] == ["fm"]
+    assert calls["train"] == [("fm", 6, False)]
+
+
+def test_learning_curve_trains_one_run_and_evaluates_each_checkpoint(monkeypatch, tmp_path):
+    import lerobot_onestep.sim.benchmark as benchmark
+
+    calls = {"train": [], "eval": []}
+
+    def fake_train(data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume):
+        assert (steps, save_freq) == (30, 10)
+        checkpoint = run_dir / "checkpoints" / f"{stop_at:06d}" / "pretrained_model"
+        checkpoint.mkdir(parents=True, exist_ok=True)
+        if not resume:
+            command = benchmark.lerobot_train_command(
+                data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq
+            )
+            run_dir.with_name(run_dir.name + ".log").write_text(" ".join(command) + "\n")
+        calls["train"].append((run_dir.name, stop_at, resume))
+        return checkpoint
+
+    def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, episode_length, batch_size):
+        step = int(checkpoint.parent.name)
+        calls["eval"].append((step, num_inference_steps))
+        return {"task": task, "num_inference_steps": num_inference_steps, "n_episodes": episodes,
+                "successes": step // 10, "success_rate": step / 40, "success_ci95": [0.0, 1.0],
+                "mean_episode_length": 9.0, "median_chunk_latency_ms": 1.0, "per_episode": []}
+
+    monkeypatch.setattr(benchmark, "prepare_demos", lambda task, root, *a: root)
+    monkeypatch.setattr(benchmark, "train_policy", fake_train)
+    monkeypatch.setattr(benchmark, "evaluate_policy", fake_eval)
+    kwargs = {"steps": 30, "episodes": 4, "demos": 2, "size": "bench", "eval_at": [10, 30]}
+    rows = benchmark.run_success_benchmark(["push-v3"], ["fm10", "fm1"], tmp_path, **kwargs)
+    # One run, paused at step 10 and continued to 30; both NFEs evaluated at each checkpoint.
+    assert calls["train"] == [("fm", 10, False), ("fm", 30, True)]
+    assert calls["eval"] == [(10, 10), (10, 1), (30, 10), (30, 1)]
+    assert [(r["method"], r["step"]) for r in rows] == [("fm10", 10), ("fm1", 10), ("fm10", 30), ("fm1", 30)]
+    assert (tmp_path / "learning_curves.png").stat().st_size > 0
+    assert "| step |" in (tmp_path / "results.md").read_text().replace("step  ", "step ")
+
+    # Resumed after the first point: only the missing checkpoint is trained (continuing the run).
+    results = json.loads((tmp_path / "results.json").read_text())
+    results["results"] = results["results"][:2]
+    (tmp_path / "results.json").write_text(json.dumps(results))
+    calls = {"train": [], "eval": []}
+    benchmark.run_success_benchmark(["push-v3"], ["fm10", "fm1"], tmp_path, resume=True, **kwargs)
+    assert calls["train"] == [("fm", 30, True)]
+    assert calls["eval"] == [(30, 10), (30, 1)]
+
+    with pytest.raises(ValueError, match="eval_at"):
+        benchmark.run_success_benchmark(["push-v3"], ["fm1"], tmp_path, **{**kwargs, "eval_at": [10, 40]})

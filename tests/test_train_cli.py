@@ -98,3 +98,36 @@ def test_resume_from_train_config(trained):
     # EMA teacher and curriculum continue from the checkpoint rather than restarting
     assert int(load_file(resumed)["optimizer_step"]) == 6
     assert "dtfc_alpha_curr:1.000" in log
+
+
+def test_train_policy_pauses_at_a_checkpoint_and_resumes_to_the_end(tmp_path):
+    """Learning curves: lerobot-train stopped once the checkpoint of `stop_at` is complete, then continued."""
+    from conftest import write_dataset
+
+    from lerobot_onestep.sim.train import last_checkpoint_step, train_policy
+
+    data = write_dataset(tmp_path / "state_ds", with_image=False)
+    flags = [
+        "--policy.type=onestep_flow", "--policy.n_layers=2", "--policy.n_heads=2", "--policy.dim_model=32",
+        "--policy.freq_warmup_steps=4",
+    ]
+    run = tmp_path / "run"
+    args = {"steps": 6, "batch_size": 8, "num_workers": 0, "save_freq": 2, "echo": False}
+    first = train_policy(data, run, flags, stop_at=2, **args)
+    assert first == run / "checkpoints" / "000002" / "pretrained_model"
+    assert last_checkpoint_step(run) == 2
+    assert int(load_file(first / "model.safetensors")["optimizer_step"]) == 2
+    with pytest.raises(FileExistsError):
+        train_policy(data, run, flags, stop_at=4, **args)  # without resume the run is not overwritten
+
+    final = train_policy(data, run, flags, stop_at=6, resume=True, **args)
+    assert final == run / "checkpoints" / "000006" / "pretrained_model"
+    assert int(load_file(final / "model.safetensors")["optimizer_step"]) == 6
+    log = run.with_name("run.log").read_text().splitlines()
+    assert "--save_freq=2" in log[0] and any(line.startswith("# resumed from step 2:") for line in log)
+    # A checkpoint that exists already is returned without training again.
+    size = len(log)
+    assert train_policy(data, run, flags, stop_at=4, resume=True, **args) == run / "checkpoints" / "000004" / "pretrained_model"
+    assert len(run.with_name("run.log").read_text().splitlines()) == size
+    with pytest.raises(ValueError, match="stop_at"):
+        train_policy(data, run, flags, stop_at=3, resume=True, **args)

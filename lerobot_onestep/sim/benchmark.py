@@ -8,6 +8,7 @@ demonstrations (`evaluate_policy`).
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import time
 from collections.abc import Sequence
@@ -44,15 +45,14 @@ def prepare_demos(
     )
 
 
-def _finished_run(run_dir: Path, data_root: Path, flags: Sequence[str], steps: int, batch_size: int) -> Path | None:
-    """The checkpoint of a lerobot-train run at `run_dir` that finished with exactly the command line
-    `train_policy` would use now, else None."""
-    checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
+def _same_run(run_dir: Path, data_root: Path, flags: Sequence[str], steps: int, batch_size: int, save_freq: int) -> bool:
+    """Whether the lerobot-train run at `run_dir` (finished or not) was started with exactly the command
+    line `train_policy` would use now (the first line of its log)."""
     log = run_dir.with_name(run_dir.name + ".log")
-    if not (checkpoint / "config.json").exists() or not log.exists():
-        return None
-    command = " ".join(lerobot_train_command(data_root, run_dir, flags, steps=steps, batch_size=batch_size))
-    return checkpoint if log.read_text().splitlines()[0] == command else None
+    if not run_dir.exists() or not log.exists():
+        return False
+    command = lerobot_train_command(data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq)
+    return log.read_text().splitlines()[0] == " ".join(command)
 
 
 def _fresh_dir(path: Path, keep: bool = False) -> Path | None:
@@ -193,6 +193,7 @@ def run_success_benchmark(
     extra_flags: Sequence[str] = (),
     resume: bool = False,
     eval_batch_size: int = 1,
+    eval_at: Sequence[int] | None = None,
 ) -> list[dict[str, Any]]:
     """Train every method on the same demonstrations and steps, evaluate each on the same seeds.
 
@@ -205,14 +206,24 @@ def run_success_benchmark(
     the policies get `--policy.point_cloud_num_points` to match);
     `extra_flags` go to every lerobot-train run; `episode_length` is each task's horizon unless given.
 
+    `eval_at` makes learning curves: each run is trained once for `steps` steps (its schedule is that
+    of a `steps`-step run), saving a checkpoint every gcd(`eval_at`) steps, and every method is
+    evaluated at each step of `eval_at` (each at most `steps`); lerobot-train is paused while a
+    checkpoint is evaluated and then resumed. Every row records its `step`. Default: `steps` only.
+
     With `resume`, the evaluations already in `out`/results.json are kept and not rerun, and a run whose
-    lerobot-train finished with the same command line is not trained again. `eval_batch_size` episodes
+    lerobot-train was started with the same command line continues from its last checkpoint (or is
+    not trained at all when it has the checkpoint an evaluation needs). `eval_batch_size` episodes
     run side by side (a vector env, one batched policy call per step): the rates are those of batch 1,
     the chunk latencies are of a batch (the latency benchmark measures batch 1).
     """
     out = Path(out)
     torch.set_num_threads(eval_threads)
     resolved = [resolve_method(m, size) for m in methods]
+    eval_steps = sorted(set(eval_at)) if eval_at else [steps]
+    if eval_steps[0] < 1 or eval_steps[-1] > steps:
+        raise ValueError(f"eval_at={list(eval_at or [])} is invalid: expected steps in [1, steps={steps}].")
+    save_freq = math.gcd(*eval_steps)
     rows: list[dict[str, Any]] = []
     if resume and (out / "results.json").exists():
         rows = json.loads((out / "results.json").read_text())["results"]
@@ -221,6 +232,7 @@ def run_success_benchmark(
         "tasks": list(tasks),
         "methods": [m.name for m in resolved],
         "steps": steps,
+        "eval_at": eval_steps,
         "size": size,
         "obs_type": obs_type,
         "image_size": image_size if obs_type != "state" else None,
@@ -237,38 +249,45 @@ def run_success_benchmark(
     for task in tasks:
         data_root = prepare_demos(task, out / "data" / task, demos, obs_type, image_size, num_points)
         for run in dict.fromkeys(m.run for m in resolved):
-            done = {(r["task"], r["method"]) for r in rows}
-            run_methods = [m for m in resolved if m.run == run and (task, m.name) not in done]
-            if not run_methods:
-                continue
+            run_methods = [m for m in resolved if m.run == run]
             flags = (
                 *run_methods[0].train_flags,
                 *short_run_flags(run_methods[0], steps),
                 *observation_flags(run_methods[0], obs_type, num_points),
                 *extra_flags,
             )
-            names = ", ".join(m.name for m in run_methods)
             run_dir = out / "train" / task / run
-            checkpoint = _finished_run(run_dir, data_root, flags, steps, batch_size) if resume else None
-            if checkpoint is None:
-                print(f"[{task}] training {run} ({names}) for {steps} steps ...", flush=True)
+            continuing = resume and _same_run(run_dir, data_root, flags, steps, batch_size, save_freq)
+            for step in eval_steps:
+                # Rows written before learning curves existed were evaluated at the run's last step.
+                done = {(r["task"], r["method"], r.get("step", steps)) for r in rows}
+                pending = [m for m in run_methods if (task, m.name, step) not in done]
+                if not pending:
+                    continue
+                names = ", ".join(m.name for m in pending)
+                if not continuing:
+                    _fresh_dir(run_dir)
+                print(f"[{task}] training {run} ({names}) to step {step} of {steps} ...", flush=True)
                 t = time.perf_counter()
-                checkpoint = train_policy(data_root, _fresh_dir(run_dir), flags, steps=steps, batch_size=batch_size)
-                meta["train_s"][f"{task}/{run}"] = time.perf_counter() - t
-            else:
-                print(f"[{task}] reusing the finished run {run_dir} ({names})", flush=True)
-            for method in run_methods:
-                result = evaluate_policy(
-                    checkpoint,
-                    task,
-                    episodes,
-                    seed_start,
-                    num_inference_steps=method.num_inference_steps,
-                    episode_length=episode_length,
-                    batch_size=eval_batch_size,
+                checkpoint = train_policy(
+                    data_root, run_dir, flags, steps=steps, batch_size=batch_size,
+                    save_freq=save_freq, stop_at=step, resume=continuing,
                 )
-                rows.append({"method": method.name, "train_flags": list(flags), **result})
-                write_report(rows, out, meta, title=f"Success rates ({steps} steps, {demos} demos)")
-                print(markdown_table(rows[-1:]).splitlines()[-1], flush=True)
+                key = f"{task}/{run}"
+                meta["train_s"][key] = meta["train_s"].get(key, 0.0) + time.perf_counter() - t
+                continuing = True
+                for method in pending:
+                    result = evaluate_policy(
+                        checkpoint,
+                        task,
+                        episodes,
+                        seed_start,
+                        num_inference_steps=method.num_inference_steps,
+                        episode_length=episode_length,
+                        batch_size=eval_batch_size,
+                    )
+                    rows.append({"method": method.name, "step": step, "train_flags": list(flags), **result})
+                    write_report(rows, out, meta, title=f"Success rates ({steps} steps, {demos} demos)")
+                    print(markdown_table(rows[-1:]).splitlines()[-1], flush=True)
     print("\n" + markdown_table(rows) + "\n")
     return rows

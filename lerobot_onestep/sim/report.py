@@ -12,8 +12,8 @@ TABLE_COLUMNS = ("task", "method", "NFE", "success", "95% CI", "mean length", "c
 MULTIMODAL_COLUMNS = ("mode commitment", "routes", "mean jerk")
 
 
-def table_row(row: dict[str, Any], multimodal: bool = False) -> list[str]:
-    """One evaluation summary (with `method` added) as table cells."""
+def table_row(row: dict[str, Any], multimodal: bool = False, with_step: bool = False) -> list[str]:
+    """One evaluation summary (with `method` added) as table cells; `with_step` adds its training step."""
     low, high = row["success_ci95"]
     extra = []
     if multimodal:
@@ -25,6 +25,7 @@ def table_row(row: dict[str, Any], multimodal: bool = False) -> list[str]:
     return [
         row["task"],
         row["method"],
+        *([str(row.get("step", "-"))] if with_step else []),
         "-" if row.get("num_inference_steps") is None else str(row["num_inference_steps"]),
         f"{row['success_rate']:.2f} ({row['successes']}/{row['n_episodes']})",
         f"[{low:.2f}, {high:.2f}]",
@@ -36,10 +37,12 @@ def table_row(row: dict[str, Any], multimodal: bool = False) -> list[str]:
 
 def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     """A GitHub-markdown table of evaluation summaries (with mode commitment, routes and jerk columns
-    when any row has them)."""
+    when any row has them, and a training-step column when the rows are a learning curve)."""
     multimodal = any("mode_commitment" in r for r in rows)
-    header = [*TABLE_COLUMNS, *(MULTIMODAL_COLUMNS if multimodal else ())]
-    cells = [header, *(table_row(r, multimodal) for r in rows)]
+    with_step = len({r.get("step") for r in rows}) > 1
+    columns = [*TABLE_COLUMNS[:2], *(["step"] if with_step else []), *TABLE_COLUMNS[2:]]
+    header = [*columns, *(MULTIMODAL_COLUMNS if multimodal else ())]
+    cells = [header, *(table_row(r, multimodal, with_step) for r in rows)]
     widths = [max(len(line[i]) for line in cells) for i in range(len(header))]
 
     def fmt(line: list[str]) -> str:
@@ -67,7 +70,7 @@ def plot_success(rows: Sequence[dict[str, Any]], path: str | Path, title: str = 
             match = [r for r in rows if r["task"] == task and r["method"] == method]
             if not match:
                 continue
-            r = match[0]
+            r = max(match, key=lambda row: row.get("step", 0))  # a learning curve's last point
             low, high = r["success_ci95"]
             xs.append(i + (j - (len(methods) - 1) / 2) * width)
             heights.append(r["success_rate"])
@@ -90,11 +93,57 @@ def plot_success(rows: Sequence[dict[str, Any]], path: str | Path, title: str = 
 def write_report(
     rows: Sequence[dict[str, Any]], out_dir: str | Path, meta: dict[str, Any], title: str
 ) -> dict[str, Path]:
-    """Write results.json (`meta` and the rows, per-episode detail included), results.md and success.png."""
+    """Write results.json (`meta` and the rows, per-episode detail included), results.md and success.png,
+    and learning_curves.png when the rows come from several training steps."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"json": out_dir / "results.json", "markdown": out_dir / "results.md", "plot": out_dir / "success.png"}
     paths["json"].write_text(json.dumps({**meta, "results": list(rows)}, indent=2))
     paths["markdown"].write_text(f"# {title}\n\n{markdown_table(rows)}\n")
     plot_success(rows, paths["plot"], title=title)
+    if len({r.get("step") for r in rows}) > 1:
+        paths["curves"] = plot_learning_curves(rows, out_dir / "learning_curves.png", title=title)
     return paths
+
+
+def plot_learning_curves(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "Learning curves") -> Path:
+    """Success rate (with 95% Wilson intervals) and, on multimodal tasks, mode commitment against the
+    training step of each row, one line per method, one column of panels per task."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    multimodal = any("mode_commitment" in r for r in rows)
+    n_rows = 2 if multimodal else 1
+    fig, axes = plt.subplots(n_rows, len(tasks), figsize=(4.2 * len(tasks), 3.0 * n_rows), squeeze=False)
+    for j, task in enumerate(tasks):
+        for method in methods:
+            points = sorted((r for r in rows if r["task"] == task and r["method"] == method), key=lambda r: r.get("step", 0))
+            if not points:
+                continue
+            steps = [r.get("step", 0) for r in points]
+            success = [r["success_rate"] for r in points]
+            low = [r["success_rate"] - r["success_ci95"][0] for r in points]
+            high = [r["success_ci95"][1] - r["success_rate"] for r in points]
+            axes[0, j].errorbar(steps, success, yerr=[low, high], marker="o", capsize=3, label=method)
+            if multimodal and all("mode_commitment" in r for r in points):
+                axes[1, j].plot(steps, [r["mode_commitment"] for r in points], marker="o", label=method)
+        axes[0, j].set_title(task)
+        axes[0, j].set_ylabel("success rate (95% CI)")
+        for i in range(n_rows):
+            axes[i, j].set_ylim(-0.02, 1.05)
+            axes[i, j].set_xscale("log")
+            axes[i, j].set_xlabel("training steps")
+        if multimodal:
+            axes[1, j].set_ylabel("mode commitment")
+    axes[0, 0].legend(fontsize=7, loc="lower right")
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path

@@ -6,6 +6,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -32,8 +33,11 @@ def lerobot_train_command(
     seed: int = 1000,
     num_workers: int = 1,
     log_freq: int | None = None,
+    save_freq: int | None = None,
 ) -> list[str]:
-    """The lerobot-train command line that trains `policy_flags` (which include `--policy.type`) offline."""
+    """The lerobot-train command line that trains `policy_flags` (which include `--policy.type`) offline.
+
+    A checkpoint is saved every `save_freq` steps (default: only at the end, after `steps`)."""
     dataset_root = Path(dataset_root)
     return [
         console_script("lerobot-train"),
@@ -43,13 +47,36 @@ def lerobot_train_command(
         f"--output_dir={output_dir}",
         f"--steps={steps}",
         f"--batch_size={batch_size}",
-        f"--save_freq={steps}",
+        f"--save_freq={save_freq or steps}",
         f"--log_freq={log_freq or max(1, min(200, steps // 10))}",
         f"--seed={seed}",
         f"--num_workers={num_workers}",
         "--policy.device=cpu",
         "--wandb.enable=false",
     ]
+
+
+def lerobot_resume_command(output_dir: str | Path) -> list[str]:
+    """The lerobot-train command line that continues the run at `output_dir` from its last checkpoint."""
+    config = Path(output_dir) / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    return [console_script("lerobot-train"), f"--config_path={config}", "--resume=true"]
+
+
+def last_checkpoint_step(output_dir: str | Path) -> int | None:
+    """The step of the run's last complete checkpoint (lerobot-train moves `checkpoints/last` to a
+    checkpoint once it is fully written), or None when it has none."""
+    last = Path(output_dir) / "checkpoints" / "last"
+    if not last.is_symlink() and not last.exists():
+        return None
+    name = last.resolve().name
+    return int(name) if name.isdigit() else None
+
+
+def step_checkpoint(output_dir: str | Path, step: int, total_steps: int) -> Path:
+    """The `pretrained_model` directory lerobot-train writes after `step` of a `total_steps` run."""
+    from lerobot.common.train_utils import get_step_checkpoint_dir
+
+    return get_step_checkpoint_dir(Path(output_dir), total_steps, step) / "pretrained_model"
 
 
 def train_policy(
@@ -62,11 +89,20 @@ def train_policy(
     seed: int = 1000,
     num_workers: int = 1,
     echo: bool = True,
+    save_freq: int | None = None,
+    stop_at: int | None = None,
+    resume: bool = False,
 ) -> Path:
-    """Run lerobot-train to completion and return the final checkpoint's `pretrained_model` directory.
+    """Run lerobot-train and return the `pretrained_model` directory of its checkpoint at `stop_at`.
 
-    `output_dir` must not exist (lerobot-train refuses to overwrite a run); the full log goes to
-    `<output_dir>.log`, and LeRobot's periodic "step:" lines are echoed when `echo` is set.
+    `output_dir` must not exist (lerobot-train refuses to overwrite a run) unless `resume` is set; the
+    full log goes to `<output_dir>.log`, and LeRobot's periodic "step:" lines are echoed when `echo`
+    is set. The run is scheduled for `steps` steps (its learning-rate schedule and DTFC curriculum
+    follow `steps`) and saves a checkpoint every `save_freq` steps. With `stop_at` (a multiple of
+    `save_freq`, at most `steps`; default `steps`) lerobot-train is stopped as soon as the checkpoint
+    of that step is complete: a learning curve evaluates it, then calls again with `resume` to go on.
+    With `resume`, a run at `output_dir` continues from its last checkpoint (`lerobot-train
+    --resume=true`), and a run that already has the checkpoint of `stop_at` is not trained at all.
 
     Unless OMP_NUM_THREADS is set, torch gets the cores the data loader workers leave free: on 2 cores,
     one compute thread and one worker. Loading a batch of 64 LeRobotDataset items takes about as long as
@@ -74,13 +110,26 @@ def train_policy(
     slow each step down several times.
     """
     output_dir = Path(output_dir)
-    if output_dir.exists():
-        raise FileExistsError(f"Training output_dir {output_dir} already exists; lerobot-train would refuse it.")
-    output_dir.parent.mkdir(parents=True, exist_ok=True)
+    stop_at = steps if stop_at is None else stop_at
+    if not 1 <= stop_at <= steps:
+        raise ValueError(f"stop_at={stop_at} is invalid: expected a step in [1, steps={steps}].")
+    if stop_at != steps and stop_at % (save_freq or steps) != 0:
+        raise ValueError(f"stop_at={stop_at} is not a checkpoint step of save_freq={save_freq or steps}.")
+    checkpoint = step_checkpoint(output_dir, stop_at, steps)
     log_path = output_dir.with_name(output_dir.name + ".log")
-    command = lerobot_train_command(
-        dataset_root, output_dir, policy_flags, steps=steps, batch_size=batch_size, seed=seed, num_workers=num_workers
-    )
+    done = last_checkpoint_step(output_dir) if resume else None
+    if done is not None and done >= stop_at and (checkpoint / "config.json").exists():
+        return checkpoint
+    if done is not None:
+        command = lerobot_resume_command(output_dir)
+    elif output_dir.exists():
+        raise FileExistsError(f"Training output_dir {output_dir} already exists; lerobot-train would refuse it.")
+    else:
+        command = lerobot_train_command(
+            dataset_root, output_dir, policy_flags, steps=steps, batch_size=batch_size, seed=seed,
+            num_workers=num_workers, save_freq=save_freq,
+        )
+    output_dir.parent.mkdir(parents=True, exist_ok=True)
     env = {
         **os.environ,
         "HF_HUB_OFFLINE": "1",
@@ -89,20 +138,34 @@ def train_policy(
         "PYTHONUNBUFFERED": "1",  # stream LeRobot's log lines as they are written
     }
     env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 2) - num_workers)))
-    with open(log_path, "w") as log:
-        log.write(" ".join(command) + "\n")
+    # A resumed run appends to the log, whose first line stays the command that started the run.
+    with open(log_path, "a" if done is not None else "w") as log:
+        log.write((f"# resumed from step {done}: " if done is not None else "") + " ".join(command) + "\n")
         log.flush()
         process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
         assert process.stdout is not None
+        stopped = threading.Event()
+        if stop_at < steps:
+            def stop_when_saved() -> None:
+                while process.poll() is None:
+                    step = last_checkpoint_step(output_dir)
+                    if step is not None and step >= stop_at:
+                        stopped.set()
+                        process.terminate()
+                        return
+                    stopped.wait(1.0)
+
+            threading.Thread(target=stop_when_saved, daemon=True).start()
         for line in process.stdout:
             log.write(line)
             if echo and " step:" in line:
                 print("  step:" + line.split(" step:", 1)[1].strip()[:160], flush=True)
         returncode = process.wait()
-    if returncode != 0:
+        if stopped.is_set():
+            log.write(f"# stopped after the checkpoint of step {stop_at}\n")
+    if returncode != 0 and not stopped.is_set():
         tail = "".join(log_path.read_text().splitlines(keepends=True)[-40:])
         raise RuntimeError(f"lerobot-train exited with status {returncode}; log {log_path} ends with:\n{tail}")
-    checkpoint = output_dir / "checkpoints" / "last" / "pretrained_model"
     if not (checkpoint / "config.json").exists():
         raise RuntimeError(f"lerobot-train finished but wrote no checkpoint at {checkpoint}; see {log_path}.")
     return checkpoint
