@@ -30,12 +30,12 @@ def demo(monkeypatch, tmp_path):
             info.write_text(json.dumps({"n": n_episodes, "seeds": list(range(n_episodes))}))
         return root
 
-    def train_policy(data_root, run_dir, flags, *, steps, batch_size):
+    def train_policy(data_root, run_dir, flags, *, steps, batch_size, log_freq):
         assert not run_dir.exists(), "lerobot-train refuses an existing output_dir"
         checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
         checkpoint.mkdir(parents=True)
         (checkpoint / "config.json").write_text(json.dumps({"steps": steps}))
-        command = lerobot_train_command(data_root, run_dir, flags, steps=steps, batch_size=batch_size)
+        command = lerobot_train_command(data_root, run_dir, flags, steps=steps, batch_size=batch_size, log_freq=log_freq)
         run_dir.with_name(run_dir.name + ".log").write_text(" ".join(command) + "\nstep: done\n")
         trained.append(steps)
         return checkpoint

@@ -126,7 +126,10 @@ def run_demo(
     run_dir = out / "train" / "onestep_flow"
     checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
     log = run_dir.with_name(run_dir.name + ".log")
-    command = " ".join(lerobot_train_command(data_root, run_dir, flags, steps=steps, batch_size=batch_size))
+    log_freq = max(1, steps // 100)  # a progress-bar update every 1% of the run
+    command = " ".join(
+        lerobot_train_command(data_root, run_dir, flags, steps=steps, batch_size=batch_size, log_freq=log_freq)
+    )
     reuse = (
         not retrain
         and (checkpoint / "config.json").exists()
@@ -142,7 +145,7 @@ def run_demo(
         if kept is not None:
             print(f"Kept the previous training run: moved it to {kept} (and its .log).", flush=True)
         print(f"Training onestep_flow with lerobot-train for {steps} steps (batch {batch_size}) ...", flush=True)
-        checkpoint = train_policy(data_root, run_dir, flags, steps=steps, batch_size=batch_size)
+        checkpoint = train_policy(data_root, run_dir, flags, steps=steps, batch_size=batch_size, log_freq=log_freq)
     timings["train_s"] = time.perf_counter() - t
 
     rows = []

@@ -10,6 +10,8 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
+from .progress import TrainingProgress
+
 # The CPU-sized DiTX (4 layers, 4 heads, 256 wide), as `OneStepFlowConfig.cpu_preset`.
 CPU_MODEL_FLAGS = ("--policy.n_layers=4", "--policy.dim_model=256", "--policy.n_heads=4")
 
@@ -89,6 +91,7 @@ def train_policy(
     seed: int = 1000,
     num_workers: int = 1,
     echo: bool = True,
+    log_freq: int | None = None,
     save_freq: int | None = None,
     stop_at: int | None = None,
     resume: bool = False,
@@ -96,8 +99,9 @@ def train_policy(
     """Run lerobot-train and return the `pretrained_model` directory of its checkpoint at `stop_at`.
 
     `output_dir` must not exist (lerobot-train refuses to overwrite a run) unless `resume` is set; the
-    full log goes to `<output_dir>.log`, and LeRobot's periodic "step:" lines are echoed when `echo`
-    is set. The run is scheduled for `steps` steps (its learning-rate schedule and DTFC curriculum
+    full log goes to `<output_dir>.log`; with `echo` its path is printed and a live progress bar
+    (`TrainingProgress`: steps, rate, ETA, loss) follows LeRobot's "step:" lines, logged every
+    `log_freq` steps (default: a tenth of the run, at most 200). The run is scheduled for `steps` steps (its learning-rate schedule and DTFC curriculum
     follow `steps`) and saves a checkpoint every `save_freq` steps. With `stop_at` (a multiple of
     `save_freq`, at most `steps`; default `steps`) lerobot-train is stopped as soon as the checkpoint
     of that step is complete: a learning curve evaluates it, then calls again with `resume` to go on.
@@ -127,7 +131,7 @@ def train_policy(
     else:
         command = lerobot_train_command(
             dataset_root, output_dir, policy_flags, steps=steps, batch_size=batch_size, seed=seed,
-            num_workers=num_workers, save_freq=save_freq,
+            num_workers=num_workers, save_freq=save_freq, log_freq=log_freq,
         )
     output_dir.parent.mkdir(parents=True, exist_ok=True)
     env = {
@@ -142,6 +146,8 @@ def train_policy(
     with open(log_path, "a" if done is not None else "w") as log:
         log.write((f"# resumed from step {done}: " if done is not None else "") + " ".join(command) + "\n")
         log.flush()
+        if echo:
+            print(f"  lerobot-train's full output: {log_path}", flush=True)
         process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
         assert process.stdout is not None
         stopped = threading.Event()
@@ -156,11 +162,15 @@ def train_policy(
                     stopped.wait(1.0)
 
             threading.Thread(target=stop_when_saved, daemon=True).start()
+        logged_every = next((int(arg.split("=", 1)[1]) for arg in command if arg.startswith("--log_freq=")), None)
+        progress = TrainingProgress(stop_at, logged_every) if echo else None
         for line in process.stdout:
             log.write(line)
-            if echo and " step:" in line:
-                print("  step:" + line.split(" step:", 1)[1].strip()[:160], flush=True)
+            if progress is not None:
+                progress.feed(line)
         returncode = process.wait()
+        if progress is not None:
+            progress.close()
         if stopped.is_set():
             log.write(f"# stopped after the checkpoint of step {stop_at}\n")
     if returncode != 0 and not stopped.is_set():
