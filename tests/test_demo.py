@@ -43,7 +43,11 @@ def demo(monkeypatch, tmp_path):
     monkeypatch.setattr(benchmark, "prepare_demos", prepare_demos)
     monkeypatch.setattr(benchmark, "train_policy", train_policy)
     monkeypatch.setattr(benchmark, "evaluate_policy", lambda *args, num_inference_steps, **kwargs: {**ROW, "num_inference_steps": num_inference_steps})
-    monkeypatch.setattr(benchmark, "write_report", lambda rows, out, meta, title: {"json": "j", "markdown": "m", "plot": "p"})
+    def write_report(rows, out, meta, title, latency=False):
+        assert latency, "the demo's picture is success against latency"
+        return {"json": "j", "markdown": "m", "plot": "p"}
+
+    monkeypatch.setattr(benchmark, "write_report", write_report)
     out = tmp_path / "demo"
 
     def run(steps=5, episodes_train=3, **kwargs):

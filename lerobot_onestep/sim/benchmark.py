@@ -172,7 +172,8 @@ def run_demo(
         "checkpoint": str(checkpoint),
         "timings": timings,
     }
-    paths = write_report(rows, out, meta, title=f"onestep_flow on {task} ({steps} steps, {episodes_train} demos)")
+    title = f"onestep_flow on {task} ({steps} steps, {episodes_train} demos)"
+    paths = write_report(rows, out, meta, title=title, latency=True)
     print(f"Wrote {paths['json']}, {paths['markdown']} and {paths['plot']} ({timings['total_s'] / 60:.1f} min in all).")
     return {**meta, "results": rows}
 

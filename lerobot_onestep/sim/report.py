@@ -90,17 +90,59 @@ def plot_success(rows: Sequence[dict[str, Any]], path: str | Path, title: str = 
     return path
 
 
+def plot_success_latency(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "Success and latency") -> Path:
+    """Success rate (95% Wilson interval) against median per-chunk latency, one point per row.
+
+    One-step inference exists for its latency, so this is the demo's picture: the same checkpoint at
+    1 and at 10 NFE, each point labelled with its method and NFE, latency on a log axis.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.2, 3.8))
+    for r in rows:
+        low, high = r["success_ci95"]
+        latency = r["median_chunk_latency_ms"]
+        nfe = r.get("num_inference_steps")
+        label = f"{r['method']}" + ("" if nfe is None or f"@{nfe}" in r["method"] else f" ({nfe} NFE)")
+        ax.errorbar(
+            [latency], [r["success_rate"]], yerr=[[r["success_rate"] - low], [high - r["success_rate"]]],
+            marker="o", markersize=7, capsize=4, linestyle="none", label=label,
+        )
+        text = f"{nfe} NFE: {r['success_rate']:.2f}, {latency:.1f} ms" if nfe is not None else f"{latency:.1f} ms"
+        ax.annotate(text, (latency, r["success_rate"]), textcoords="offset points", xytext=(8, -14), fontsize=8)
+    ax.set_xscale("log")
+    latencies = [r["median_chunk_latency_ms"] for r in rows]
+    ax.set_xlim(min(latencies) / 2.5, max(latencies) * 4)
+    ax.set_ylim(-0.02, 1.08)
+    ax.set_xlabel("median latency per action chunk (ms, log scale)")
+    ax.set_ylabel("success rate (95% CI)")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
 def write_report(
-    rows: Sequence[dict[str, Any]], out_dir: str | Path, meta: dict[str, Any], title: str
+    rows: Sequence[dict[str, Any]], out_dir: str | Path, meta: dict[str, Any], title: str, latency: bool = False
 ) -> dict[str, Path]:
     """Write results.json (`meta` and the rows, per-episode detail included), results.md and success.png,
-    and learning_curves.png when the rows come from several training steps."""
+    and learning_curves.png when the rows come from several training steps. success.png holds bars of
+    success per task and method, or with `latency` success against per-chunk latency (the demo's)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"json": out_dir / "results.json", "markdown": out_dir / "results.md", "plot": out_dir / "success.png"}
     paths["json"].write_text(json.dumps({**meta, "results": list(rows)}, indent=2))
     paths["markdown"].write_text(f"# {title}\n\n{markdown_table(rows)}\n")
-    plot_success(rows, paths["plot"], title=title)
+    # The benchmark's bars compare methods per task; the demo's one task shows what one step buys.
+    (plot_success_latency if latency else plot_success)(rows, paths["plot"], title=title)
     if len({r.get("step") for r in rows}) > 1:
         paths["curves"] = plot_learning_curves(rows, out_dir / "learning_curves.png", title=title)
     return paths
