@@ -46,7 +46,7 @@ def test_rounded_steps_past_1000_are_counted_exactly():
         assert bar.step == step
 
 
-def test_a_pipe_gets_one_complete_line_per_tenth_and_a_final_line():
+def test_a_pipe_gets_the_first_step_one_complete_line_per_tenth_and_a_final_line():
     clock, out = Clock(), io.StringIO()
     bar = TrainingProgress(100, 5, stream=out, interactive=False, clock=clock)
     for step in range(5, 105, 5):
@@ -54,7 +54,8 @@ def test_a_pipe_gets_one_complete_line_per_tenth_and_a_final_line():
         bar.feed(step_line(str(step), "0.0123456789"))
     bar.close()
     lines = out.getvalue().splitlines()
-    assert len(lines) == 11 and "done in 1m00s" in lines[-1]
+    assert len(lines) == 12 and lines[0].startswith("  [") and "5/100 steps" in lines[0]
+    assert "done in 1m00s" in lines[-1]
     assert all(line.endswith("loss 0.0123456789") for line in lines[1:])  # the loss as logged, whole
 
 

@@ -4,7 +4,8 @@ lerobot-train logs one line every `--log_freq` steps (`... step:200 smpl:13K ep:
 updt_s:0.512 data_s:0.101`), with the step rounded once it passes 1000 (`step:1K`). The bar counts
 the steps itself, measures the rate on the wall clock between those lines (data loading included)
 and shows steps, rate, ETA and the last logged loss. On a terminal it is redrawn in place every
-second; otherwise (a pipe, a log file, CI) a complete line is printed at every tenth of the run.
+second; otherwise (a pipe, a log file, CI) a complete line is printed at the first logged step and at
+every tenth of the run.
 A line is never cut: when the terminal is narrow the bar gets shorter, then goes.
 """
 
@@ -67,7 +68,7 @@ class TrainingProgress:
         self.loss: str | None = None
         self.first: tuple[int, float] | None = None  # (step, time) of the first logged line
         self.last_time: float | None = None
-        self.printed_tenths = 0
+        self.printed_tenths = -1  # the first step line is printed too: it brings the first rate
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._ticker: threading.Thread | None = None
