@@ -60,6 +60,31 @@ def test_sizes_swap_the_model_flags_and_keep_the_rest():
         resolve_method("fm1", "huge")
 
 
+def test_paper_and_flowmap_recipes_name_their_rcaf_target_and_parse_into_configs():
+    from lerobot.configs.policies import PreTrainedConfig
+
+    import lerobot_onestep  # noqa: F401  (registers onestep_flow)
+
+    paper, flowmap = resolve_method("onestep_flow_paper", "curve"), resolve_method("onestep_flow_flowmap", "curve")
+    assert paper.run != flowmap.run and paper.policy_type == flowmap.policy_type == "onestep_flow"
+    assert {"--policy.n_layers=2", "--policy.dim_model=64"} <= set(paper.train_flags)
+
+    def config(method):
+        overrides = {}
+        for flag in method.train_flags:
+            key, _, value = flag.removeprefix("--policy.").partition("=")
+            if key.startswith("rcaf_"):
+                overrides[key] = float(value) if key == "rcaf_query_fraction" else value
+        return PreTrainedConfig.get_choice_class("onestep_flow")(**overrides)
+
+    assert (config(paper).rcaf_anchor, config(paper).rcaf_form, config(paper).rcaf_query_fraction) == (
+        "data", "residual", 0.0
+    )
+    assert (config(flowmap).rcaf_anchor, config(flowmap).rcaf_form, config(flowmap).rcaf_query_fraction) == (
+        "model", "direct", 0.25
+    )
+
+
 def test_short_runs_scale_the_dtfc_curriculum_and_raise_the_learning_rate():
     flags = short_run_flags(resolve_method("fm1"), 1000)
     assert flags == ("--policy.freq_warmup_steps=200", "--policy.optimizer_lr=0.0002")
@@ -220,6 +245,9 @@ def test_learning_curve_trains_one_run_and_evaluates_each_checkpoint(monkeypatch
         assert (steps, save_freq) == (30, 10)
         checkpoint = run_dir / "checkpoints" / f"{stop_at:06d}" / "pretrained_model"
         checkpoint.mkdir(parents=True, exist_ok=True)
+        last = run_dir / "checkpoints" / "last"
+        last.unlink(missing_ok=True)
+        last.symlink_to(checkpoint.parent.name)
         if not resume:
             command = benchmark.lerobot_train_command(
                 data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq

@@ -21,7 +21,7 @@ from .demos import generate_demos, read_demo_info
 from .evaluate import DEFAULT_EVAL_SEED_START, evaluate_policy
 from .methods import observation_flags, resolve_method, short_run_flags
 from .report import markdown_table, write_report
-from .train import lerobot_train_command, train_policy
+from .train import last_checkpoint_step, lerobot_train_command, train_policy
 
 
 def prepare_demos(
@@ -261,7 +261,12 @@ def run_success_benchmark(
                 *extra_flags,
             )
             run_dir = out / "train" / task / run
-            continuing = resume and _same_run(run_dir, data_root, flags, steps, batch_size, save_freq)
+            # A run stopped before its first checkpoint has nothing to continue from: it starts afresh.
+            continuing = (
+                resume
+                and _same_run(run_dir, data_root, flags, steps, batch_size, save_freq)
+                and last_checkpoint_step(run_dir) is not None
+            )
             for step in eval_steps:
                 # Rows written before learning curves existed were evaluated at the run's last step.
                 done = {(r["task"], r["method"], r.get("step", steps)) for r in rows}

@@ -16,11 +16,30 @@ from .train import CPU_MODEL_FLAGS
 #   bench: DiTX 4 layers x 128 (1.8M), U-Net down_dims 40/80/160 (2.0M). A training step at this size
 #          takes about as long as LeRobotDataset takes to load a batch of 64 (0.2 s), so a multi-task
 #          table fits a CPU session; at cpu size a step is 3x longer.
+#   curve: DiTX 2 layers x 64 (0.24M), the learning-curve size: a 10,000-step onestep_flow run of a
+#          state task takes about 10 minutes on one core (50 ms a step with data loading), so a
+#          three-point curve of several methods fits a CPU session. Its U-Net (down_dims 20/40/80) is
+#          not matched to it; diffusion baselines are sized separately.
 SIZES = {
     "cpu": (CPU_MODEL_FLAGS, "[80,160,320]"),
     "bench": (("--policy.n_layers=4", "--policy.dim_model=128", "--policy.n_heads=4"), "[40,80,160]"),
+    "curve": (("--policy.n_layers=2", "--policy.dim_model=64", "--policy.n_heads=4"), "[20,40,80]"),
 }
 ONESTEP_FLAGS = ("--policy.type=onestep_flow", *CPU_MODEL_FLAGS)
+# The paper's RCAF target, named explicitly so that the row keeps its meaning whatever the defaults.
+PAPER_RCAF_FLAGS = (
+    "--policy.rcaf_anchor=data",
+    "--policy.rcaf_form=residual",
+    "--policy.rcaf_query_fraction=0.0",
+)
+# The flow-map recipe (docs/method.md, "Where we depart from the paper"): the anchor step along the
+# teacher's own instantaneous velocity, the unit-gain direct form, and a quarter of the consistency part
+# at the inference query (t_s, dt) = (0, 1).
+FLOWMAP_RCAF_FLAGS = (
+    "--policy.rcaf_anchor=model",
+    "--policy.rcaf_form=direct",
+    "--policy.rcaf_query_fraction=0.25",
+)
 # All three switches off: plain conditional flow matching over the whole batch (paper Eq. 3).
 PLAIN_FM_FLAGS = ("--policy.use_rcaf=false", "--policy.use_dtfc=false", "--policy.use_cfm=false")
 ABLATION_SWITCHES = {"+rcaf": "use_rcaf", "+dtfc": "use_dtfc", "+cfm": "use_cfm"}
@@ -39,7 +58,8 @@ DIFFUSION_FLAGS = (
 SHORT_RUN_STEPS = 20_000
 SHORT_RUN_LR = 2e-4
 METHOD_HELP = (
-    "onestep_flow (1 NFE), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
+    "onestep_flow (the config's defaults, 1 NFE), onestep_flow_paper (the paper's RCAF target), "
+    "onestep_flow_flowmap (model anchor, direct form, query coverage), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
     "consistency target, 1 NFE), +rcaf / +dtfc / +cfm (plain FM plus one switch, 1 NFE), -rcaf / -dtfc / "
     "-cfm (the full objective less one switch, 1 NFE), diffusion_ddimN "
     "(LeRobot diffusion, N DDIM steps); append @N to evaluate at N NFE instead"
@@ -76,6 +96,10 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         raise ValueError(f"Method {name!r}: the part after '@' must be a number of inference steps.")
     if base == "onestep_flow":
         run, flags, nfe = "onestep_flow", ONESTEP_FLAGS, 1
+    elif base == "onestep_flow_paper":
+        run, flags, nfe = "onestep_flow_paper", (*ONESTEP_FLAGS, *PAPER_RCAF_FLAGS), 1
+    elif base == "onestep_flow_flowmap":
+        run, flags, nfe = "onestep_flow_flowmap", (*ONESTEP_FLAGS, *FLOWMAP_RCAF_FLAGS), 1
     elif match := re.fullmatch(r"fm(\d+)", base):
         run, flags, nfe = "fm", (*ONESTEP_FLAGS, *PLAIN_FM_FLAGS), int(match.group(1))
     elif base == "maniflow":
