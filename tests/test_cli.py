@@ -267,22 +267,25 @@ def test_learning_curve_trains_one_run_and_evaluates_each_checkpoint(monkeypatch
     monkeypatch.setattr(benchmark, "train_policy", fake_train)
     monkeypatch.setattr(benchmark, "evaluate_policy", fake_eval)
     kwargs = {"steps": 30, "episodes": 4, "demos": 2, "size": "bench", "eval_at": [10, 30]}
-    rows = benchmark.run_success_benchmark(["push-v3"], ["fm10", "fm1"], tmp_path, **kwargs)
-    # One run, paused at step 10 and continued to 30; both NFEs evaluated at each checkpoint.
-    assert calls["train"] == [("fm", 10, False), ("fm", 30, True)]
-    assert calls["eval"] == [(10, 10), (10, 1), (30, 10), (30, 1)]
-    assert [(r["method"], r["step"]) for r in rows] == [("fm10", 10), ("fm1", 10), ("fm10", 30), ("fm1", 30)]
+    rows = benchmark.run_success_benchmark(["push-v3"], ["fm10", "fm1", "maniflow"], tmp_path, **kwargs)
+    # Each run paused at step 10 and continued to 30, every run reaching a step before any goes on;
+    # both NFEs of the fm run evaluated at each of its checkpoints.
+    assert calls["train"] == [("fm", 10, False), ("maniflow", 10, False), ("fm", 30, True), ("maniflow", 30, True)]
+    assert calls["eval"] == [(10, 10), (10, 1), (10, 1), (30, 10), (30, 1), (30, 1)]
+    assert [(r["method"], r["step"]) for r in rows] == [
+        ("fm10", 10), ("fm1", 10), ("maniflow", 10), ("fm10", 30), ("fm1", 30), ("maniflow", 30)
+    ]
     assert (tmp_path / "learning_curves.png").stat().st_size > 0
     assert "| step |" in (tmp_path / "results.md").read_text().replace("step  ", "step ")
 
     # Resumed after the first point: only the missing checkpoint is trained (continuing the run).
     results = json.loads((tmp_path / "results.json").read_text())
-    results["results"] = results["results"][:2]
+    results["results"] = results["results"][:3]
     (tmp_path / "results.json").write_text(json.dumps(results))
     calls = {"train": [], "eval": []}
-    benchmark.run_success_benchmark(["push-v3"], ["fm10", "fm1"], tmp_path, resume=True, **kwargs)
-    assert calls["train"] == [("fm", 30, True)]
-    assert calls["eval"] == [(30, 10), (30, 1)]
+    benchmark.run_success_benchmark(["push-v3"], ["fm10", "fm1", "maniflow"], tmp_path, resume=True, **kwargs)
+    assert calls["train"] == [("fm", 30, True), ("maniflow", 30, True)]
+    assert calls["eval"] == [(30, 10), (30, 1), (30, 1)]
 
     with pytest.raises(ValueError, match="eval_at"):
         benchmark.run_success_benchmark(["push-v3"], ["fm1"], tmp_path, **{**kwargs, "eval_at": [10, 40]})

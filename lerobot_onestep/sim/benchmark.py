@@ -213,7 +213,8 @@ def run_success_benchmark(
     `eval_at` makes learning curves: each run is trained once for `steps` steps (its schedule is that
     of a `steps`-step run), saving a checkpoint every gcd(`eval_at`) steps, and every method is
     evaluated at each step of `eval_at` (each at most `steps`); lerobot-train is paused while a
-    checkpoint is evaluated and then resumed. Every row records its `step`. Default: `steps` only.
+    checkpoint is evaluated and then resumed, and every run reaches a step before any goes on to the
+    next. Every row records its `step`. Default: `steps` only.
 
     With `resume`, the evaluations already in `out`/results.json are kept and not rerun, and a run whose
     lerobot-train was started with the same command line continues from its last checkpoint (or is
@@ -252,6 +253,7 @@ def run_success_benchmark(
     }
     for task in tasks:
         data_root = prepare_demos(task, out / "data" / task, demos, obs_type, image_size, num_points)
+        runs = {}
         for run in dict.fromkeys(m.run for m in resolved):
             run_methods = [m for m in resolved if m.run == run]
             flags = (
@@ -267,24 +269,28 @@ def run_success_benchmark(
                 and _same_run(run_dir, data_root, flags, steps, batch_size, save_freq)
                 and last_checkpoint_step(run_dir) is not None
             )
-            for step in eval_steps:
+            runs[run] = {"methods": run_methods, "flags": flags, "dir": run_dir, "continuing": continuing}
+        # Budget-major: every run reaches a step of the curve before any run goes on to the next one, so
+        # that each budget's comparison is complete as early as possible.
+        for step in eval_steps:
+            for run, spec in runs.items():
                 # Rows written before learning curves existed were evaluated at the run's last step.
                 done = {(r["task"], r["method"], r.get("step", steps)) for r in rows}
-                pending = [m for m in run_methods if (task, m.name, step) not in done]
+                pending = [m for m in spec["methods"] if (task, m.name, step) not in done]
                 if not pending:
                     continue
                 names = ", ".join(m.name for m in pending)
-                if not continuing:
-                    _fresh_dir(run_dir)
+                if not spec["continuing"]:
+                    _fresh_dir(spec["dir"])
                 print(f"[{task}] training {run} ({names}) to step {step} of {steps} ...", flush=True)
                 t = time.perf_counter()
                 checkpoint = train_policy(
-                    data_root, run_dir, flags, steps=steps, batch_size=batch_size,
-                    save_freq=save_freq, stop_at=step, resume=continuing,
+                    data_root, spec["dir"], spec["flags"], steps=steps, batch_size=batch_size,
+                    save_freq=save_freq, stop_at=step, resume=spec["continuing"],
                 )
                 key = f"{task}/{run}"
                 meta["train_s"][key] = meta["train_s"].get(key, 0.0) + time.perf_counter() - t
-                continuing = True
+                spec["continuing"] = True
                 for method in pending:
                     result = evaluate_policy(
                         checkpoint,
@@ -295,7 +301,7 @@ def run_success_benchmark(
                         episode_length=episode_length,
                         batch_size=eval_batch_size,
                     )
-                    rows.append({"method": method.name, "step": step, "train_flags": list(flags), **result})
+                    rows.append({"method": method.name, "step": step, "train_flags": list(spec["flags"]), **result})
                     write_report(rows, out, meta, title=f"Success rates ({steps} steps, {demos} demos)")
                     print(markdown_table(rows[-1:]).splitlines()[-1], flush=True)
     print("\n" + markdown_table(rows) + "\n")
