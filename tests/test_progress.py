@@ -85,5 +85,20 @@ def test_on_a_terminal_the_line_is_redrawn_in_place():
     assert "10/10" not in text and "1/10 steps" in text
 
 
+def test_lerobot_trains_tqdm_redraws_give_the_exact_step_between_log_lines():
+    clock, out = Clock(), io.StringIO()
+    bar = TrainingProgress(1000, 10, stream=out, interactive=False, clock=clock)
+    bar.feed("Training:   0%|          | 0/1000 [00:00<?, ?step/s]\n")
+    assert bar.first is None  # startup does not count in the rate
+    for step in range(1, 13):
+        clock.now = 5.0 + step
+        tqdm = f"Training:   1%|          | {step}/1000 [00:{step:02d}<15:54,  1.04step/s]"
+        # the redraw that precedes a log line arrives joined to it
+        bar.feed(tqdm + (step_line(str(step), "0.777") if step == 10 else "\n"))
+    assert bar.step == 12 and bar.loss == "0.777" and bar.rate() == 1.0
+    bar.feed(step_line("1K"))  # a log line alone never moves tqdm's exact count
+    assert bar.step == 12
+
+
 def test_format_duration():
     assert [format_duration(s) for s in (5, 65, 3725)] == ["5s", "1m05s", "1h02m"]

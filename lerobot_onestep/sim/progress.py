@@ -1,9 +1,10 @@
 """A live progress bar of a `lerobot-train` run, fed with the lines it prints.
 
-lerobot-train logs one line every `--log_freq` steps (`... step:200 smpl:13K ep:... loss:0.123 ...
-updt_s:0.512 data_s:0.101`), with the step rounded once it passes 1000 (`step:1K`). The bar counts
-the steps itself, measures the rate on the wall clock between those lines (data loading included)
-and shows steps, rate, ETA and the last logged loss. On a terminal it is redrawn in place every
+lerobot-train (0.6.1) redraws a tqdm bar after every step (`Training:  7%|...| 70/1000 [...]`, which a
+pipe receives as one line per redraw) and logs one line every `--log_freq` steps (`... step:200
+smpl:13K ep:... loss:0.123 ...`, the step rounded once it passes 1000: `step:1K`). The bar takes the
+exact step from tqdm (or, without it, counts the logged steps), measures the rate on the wall clock
+from the first finished step (startup excluded) and shows steps, rate, ETA and the last logged loss. On a terminal it is redrawn in place every
 second; otherwise (a pipe, a log file, CI) a complete line is printed at the first logged step and at
 every tenth of the run.
 A line is never cut: when the terminal is narrow the bar gets shorter, then goes.
@@ -19,6 +20,7 @@ import time
 from collections.abc import Callable
 from typing import TextIO
 
+TQDM_STEP = re.compile(r"Training:\s*\d+%\|[^|]*\|\s*(\d+)/\d+")
 STEP_LINE = re.compile(r"\bstep:(\d+(?:\.\d+)?)([KMB]?)\s")
 LOSS = re.compile(r"\bloss:(\S+)")
 SUFFIX = {"": 1, "K": 1_000, "M": 1_000_000, "B": 1_000_000_000}
@@ -66,6 +68,7 @@ class TrainingProgress:
         self.start = clock()
         self.step = 0
         self.loss: str | None = None
+        self.tqdm_seen = False
         self.first: tuple[int, float] | None = None  # (step, time) of the first logged line
         self.last_time: float | None = None
         self.printed_tenths = -1  # the first step line is printed too: it brings the first rate
@@ -79,24 +82,30 @@ class TrainingProgress:
     # ========= input =========
 
     def feed(self, line: str) -> None:
-        """Take one line of lerobot-train's output; lines other than its step lines are ignored."""
-        match = STEP_LINE.search(line)
-        if match is None:
+        """Take one line of lerobot-train's output; lines other than its progress and step lines are ignored."""
+        bar, logged = TQDM_STEP.search(line), STEP_LINE.search(line)
+        if bar is None and logged is None:
             return
-        value, suffix = match.groups()
-        rounded = float(value) * SUFFIX[suffix]
         with self._lock:
-            counted = self.step + self.log_freq if self.log_freq and self.first is not None else None
-            # The counted step is exact; the logged one is exact below 1000 and rounded above.
-            if counted is not None and (not suffix or abs(counted - rounded) <= 0.5 * SUFFIX[suffix]):
-                self.step = counted if suffix else int(rounded)
+            if bar is not None:
+                self.tqdm_seen = True
+                step = int(bar.group(1))
+            elif self.tqdm_seen:
+                step = self.step  # tqdm already counted this step exactly
             else:
-                self.step = int(rounded)
-            self.step = min(self.step, self.total)
-            loss = LOSS.search(line)
+                value, suffix = logged.groups()
+                rounded = float(value) * SUFFIX[suffix]
+                counted = self.step + self.log_freq if self.log_freq and self.first is not None else None
+                # The counted step is exact; the logged one is exact below 1000 and rounded above.
+                if counted is not None and (not suffix or abs(counted - rounded) <= 0.5 * SUFFIX[suffix]):
+                    step = counted if suffix else int(rounded)
+                else:
+                    step = int(rounded)
+            self.step = min(step, self.total)
+            loss = LOSS.search(line) if logged is not None else None
             self.loss = loss.group(1) if loss else self.loss
             now = self.clock()
-            if self.first is None:
+            if self.first is None and self.step > 0:
                 self.first = (self.step, now)
             self.last_time = now
             self._show(final=False)
