@@ -11,10 +11,13 @@ import torch
 from lerobot_onestep.bench import all_finite, param_count, random_observation, resolve_sizes
 from lerobot_onestep.bench.diagnostics import expert_chunks, run_diagnostics
 from lerobot_onestep.bench.latency import (
+    act_inference_params,
+    build_act,
     build_diffusion,
     build_onestep,
     diffusion_down_dims,
     ditx_calls_per_chunk,
+    match_act_width,
     match_diffusion_width,
     observation_features,
     run_latency,
@@ -24,6 +27,7 @@ from lerobot_onestep.bench.objective_cost import run_objective_cost
 from conftest import TINY_MODEL
 
 TINY_DIFFUSION = (8, 16, 32)
+TINY_ACT = 16
 
 
 @pytest.fixture(autouse=True)
@@ -87,20 +91,37 @@ def test_diffusion_width_matching_finds_an_exact_count():
     assert down_dims == (16, 32, 64) and count == target
 
 
-def test_latency_json_schema_and_call_counts(tmp_path):
+def test_act_width_matching_finds_an_exact_count_and_its_vae_is_idle_at_inference():
+    features = observation_features()
+    act = build_act(features, 24)
+    target = param_count(act)
+    assert match_act_width(target, features) == (24, target)
+    assert act.config.n_obs_steps == 1 and (act.config.chunk_size, act.config.n_action_steps) == (16, 8)
+    assert 0 < act_inference_params(act) < target
+    calls = []
+    act.model.vae_encoder.register_forward_hook(lambda *_: calls.append("vae"))
+    act.model.decoder.register_forward_hook(lambda *_: calls.append("decoder"))
+    observation = {k: v[:, -1] for k, v in random_observation(features, 1, 1, torch.Generator().manual_seed(0)).items()}
+    with torch.no_grad():
+        assert act.predict_action_chunk(observation).shape == (1, 16, 4)
+    assert calls == ["decoder"]  # one forward pass, the VAE encoder idle
+
+
+def test_latency_json_schema_and_call_counts(tmp_path, capsys):
     path = tmp_path / "latency.json"
     run_latency(
         quick=True,
         json_path=str(path),
         sizes={"cpu": TINY_MODEL, "paper": TINY_MODEL},
         diffusion_down_dims_override=TINY_DIFFUSION,
+        act_dim_model_override=TINY_ACT,
         repeats={"cpu": (1, 2), "paper": (0, 1), "matmul": (0, 1)},
-        verbose=False,
     )
     result = json.loads(path.read_text())
     assert set(result) >= {
-        "machine", "onestep_flow", "diffusion", "matmul_flops_per_s", "roofline_fraction", "ratios", "targets"
+        "machine", "onestep_flow", "diffusion", "act", "matmul_flops_per_s", "roofline_fraction", "ratios", "targets"
     }
+    assert (result["precision"], result["compile"], result["machine"]["device"]) == ("fp32", False, "cpu")
     for size in ("cpu", "paper"):
         entry = result["onestep_flow"][size]
         for nfe in ("1", "2", "4", "10"):
@@ -111,12 +132,30 @@ def test_latency_json_schema_and_call_counts(tmp_path):
         # FLOPs grow with the number of DiTX calls; the encoder runs once per chunk.
         assert entry["flops_per_chunk"]["10"] > entry["flops_per_chunk"]["1"]
     assert {"ddpm100", "ddim10", "params"} <= set(result["diffusion"])
-    assert set(result["ratios"]) == {"nfe1_over_nfe10", "onestep_over_diffusion100", "onestep_over_diffusion10"}
+    act = result["act"]
+    assert act["ms"] > 0 and act["flops_per_chunk"] > 0 and act["dim_model"] == TINY_ACT
+    assert 0 < act["params_at_inference"] < act["params"] and act["chunk_size"] == 16
+    assert set(result["ratios"]) == {
+        "nfe1_over_nfe10", "onestep_over_diffusion100", "onestep_over_diffusion10", "onestep_over_act"
+    }
+    assert result["ratios"]["onestep_over_act"] == result["onestep_flow"]["cpu"]["1"] / act["ms"]
+    assert f"act (dim {TINY_ACT})" in capsys.readouterr().out  # in the printed table
     assert set(result["targets"]) == {"nfe1_over_nfe10<=0.15", "onestep_over_diffusion100<=0.05"}
     assert all(isinstance(v, bool) for v in result["targets"].values())
     assert result["ditx_calls_ok"] is True
     assert result["matmul_flops_per_s"] > 0 and 0 < result["roofline_fraction"]
     assert all_finite(result)
+
+
+def test_latency_runs_under_bf16_autocast_and_refuses_an_unknown_precision():
+    kwargs = {
+        "quick": True, "sizes": {"cpu": TINY_MODEL}, "diffusion_down_dims_override": TINY_DIFFUSION,
+        "act_dim_model_override": TINY_ACT, "repeats": {"cpu": (0, 1), "matmul": (0, 1)}, "verbose": False,
+    }
+    result = run_latency(precision="bf16", **kwargs)
+    assert result["precision"] == "bf16" and result["act"]["ms"] > 0 and result["diffusion"]["ddim10"] > 0
+    with pytest.raises(ValueError, match="precision='fp16'"):
+        run_latency(precision="fp16", **kwargs)
 
 
 def test_synthetic_task_has_two_modes_with_a_shared_start_and_goal():

@@ -6,11 +6,19 @@ import json
 import sys
 
 import pytest
+import torch
 
 from conftest import lerobot_cli, run_cli
 
 from lerobot_onestep.cli import build_parser, main
-from lerobot_onestep.sim.methods import PLAIN_FM_FLAGS, resolve_method, short_run_flags
+from lerobot_onestep.sim.methods import (
+    ACT_SHORT_RUN_LR,
+    ACT_SIZES,
+    PLAIN_FM_FLAGS,
+    SIZES,
+    resolve_method,
+    short_run_flags,
+)
 
 TINY_POLICY_ARGS = [
     "--policy-arg=--policy.n_layers=2",
@@ -90,6 +98,134 @@ def test_short_runs_scale_the_dtfc_curriculum_and_raise_the_learning_rate():
     assert flags == ("--policy.freq_warmup_steps=200", "--policy.optimizer_lr=0.0002")
     assert short_run_flags(resolve_method("onestep_flow"), 100_000) == ("--policy.freq_warmup_steps=20000",)
     assert short_run_flags(resolve_method("diffusion_ddim10"), 1000) == ("--policy.scheduler_warmup_steps=50",)
+
+
+def policy_config(method):
+    """The policy config lerobot-train's parser (draccus) builds from a method's --policy.* flags."""
+    import draccus
+    from lerobot.configs.policies import PreTrainedConfig
+
+    import lerobot_onestep  # noqa: F401  (registers onestep_flow)
+
+    args = [f.replace("--policy.", "--", 1) for f in method.train_flags if not f.startswith("--policy.type=")]
+    return draccus.parse(PreTrainedConfig.get_choice_class(method.policy_type), args=args)
+
+
+def with_features(config, state_dim=4, env_state_dim=17, action_dim=4):
+    """`config` on CPU with the features of a Meta-World state dataset as the benchmark records it."""
+    from lerobot_onestep.bench import vector_features
+
+    features = vector_features(state_dim, action_dim, env_state_dim=env_state_dim)
+    config.input_features, config.output_features = features["input_features"], features["output_features"]
+    config.device = "cpu"
+    return config
+
+
+def test_act_methods_take_onestep_flows_chunking_or_acts_own_and_one_nfe():
+    from lerobot.configs.types import NormalizationMode
+
+    act, default = resolve_method("act", "bench"), resolve_method("act_default", "bench")
+    assert act.policy_type == default.policy_type == "act" and act.run != default.run
+    assert act.num_inference_steps == default.num_inference_steps == 1
+    config, default_config = policy_config(act), policy_config(default)
+    assert (config.chunk_size, config.n_action_steps, config.n_obs_steps) == (16, 8, 1)
+    assert (default_config.chunk_size, default_config.n_action_steps) == (100, 100)  # ACT's defaults
+    for c in (config, default_config):
+        assert c.dim_model == 112 and c.dim_feedforward == 700 and not c.push_to_hub
+        assert c.pretrained_backbone_weights is None  # no ImageNet download; trained from scratch like the rest
+        # LeRobot's ACT would leave the environment state unnormalised.
+        assert c.normalization_mapping["ENV"] == NormalizationMode.MEAN_STD
+    assert policy_config(resolve_method("act", "curve")).dim_model == 40
+    with pytest.raises(ValueError, match="one forward pass"):
+        resolve_method("act@10")
+    assert short_run_flags(act, 1000) == (
+        f"--policy.optimizer_lr={ACT_SHORT_RUN_LR}", f"--policy.optimizer_lr_backbone={ACT_SHORT_RUN_LR}"
+    )
+    assert short_run_flags(act, 100_000) == ()
+
+
+@pytest.mark.parametrize("size", sorted(SIZES))
+def test_act_has_about_the_parameters_of_onestep_flows_ditx_at_each_size(size):
+    from lerobot.policies.act.modeling_act import ACTPolicy
+
+    from lerobot_onestep.bench import param_count
+    from lerobot_onestep.modeling_onestep_flow import OneStepFlowPolicy
+
+    assert set(ACT_SIZES) == set(SIZES)
+    act = param_count(ACTPolicy(with_features(policy_config(resolve_method("act", size)))))
+    onestep_config = with_features(policy_config(resolve_method("onestep_flow", size)))
+    ditx = param_count(OneStepFlowPolicy(onestep_config).model)
+    assert abs(act / ditx - 1) <= 0.15, (size, act, ditx)
+
+
+def test_winning_diffusion_keeps_its_unet_at_every_size_and_names_its_sampler():
+    from lerobot.configs.types import NormalizationMode
+
+    ddim, ddpm = resolve_method("diffusion_win_ddim10", "curve"), resolve_method("diffusion_win_ddpm100", "curve")
+    assert (ddim.num_inference_steps, ddpm.num_inference_steps) == (10, 100)
+    # The scheduler type is saved with the checkpoint and evaluation only overrides the step count.
+    assert ddim.run != ddpm.run and resolve_method("diffusion_win_ddim5").run == ddim.run
+    for method, scheduler in ((ddim, "DDIM"), (ddpm, "DDPM")):
+        config = policy_config(method)
+        assert config.down_dims == (128, 256, 512) and config.noise_scheduler_type == scheduler
+        assert (config.horizon, config.n_action_steps, config.n_obs_steps) == (16, 8, 2)
+        assert config.normalization_mapping["ENV"] == NormalizationMode.MIN_MAX  # as onestep_flow's
+        assert not config.push_to_hub
+    assert policy_config(resolve_method("diffusion_win64_ddpm100")).down_dims == (64, 128, 256)
+    # The matched-size latency baseline is unchanged.
+    assert "--policy.down_dims=[40,80,160]" in resolve_method("diffusion_ddim10", "bench").train_flags
+    assert short_run_flags(ddim, 1000) == ("--policy.scheduler_warmup_steps=50",)
+    with pytest.raises(ValueError, match="multiple of 8"):
+        resolve_method("diffusion_win12_ddim10")
+
+
+@pytest.mark.parametrize(("name", "scheduler_class", "unet_calls"), [
+    ("diffusion_win16_ddim10", "DDIMScheduler", 10), ("diffusion_win16_ddpm100", "DDPMScheduler", 100)
+])
+def test_winning_diffusion_samples_with_the_scheduler_and_steps_its_name_says(name, scheduler_class, unet_calls):
+    """What evaluate_policy builds: the checkpoint's config with num_inference_steps set to the method's NFE."""
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    method = resolve_method(name)
+    config = with_features(policy_config(method))
+    config.num_inference_steps = method.num_inference_steps
+    policy = DiffusionPolicy(config).eval()
+    assert type(policy.diffusion.noise_scheduler).__name__ == scheduler_class
+    calls = []
+    policy.diffusion.unet.register_forward_hook(lambda *_: calls.append(1))
+    g = torch.Generator().manual_seed(0)
+    observation = {key: torch.randn(1, 2, *ft.shape, generator=g) for key, ft in config.input_features.items()}
+    with torch.no_grad():
+        chunk = policy.predict_action_chunk(observation)
+    assert chunk.shape == (1, 8, 4) and len(calls) == unet_calls
+
+
+def test_diffusion_training_loss_does_not_depend_on_the_sampler():
+    """Why one DDIM and one DDPM run train the same model: both schedulers add noise alike."""
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    losses = []
+    for name in ("diffusion_win16_ddim10", "diffusion_win16_ddpm100"):
+        config = with_features(policy_config(resolve_method(name)))
+        torch.manual_seed(0)
+        policy = DiffusionPolicy(config)
+        g = torch.Generator().manual_seed(1)
+        batch = {key: torch.randn(3, 2, *ft.shape, generator=g) for key, ft in config.input_features.items()}
+        batch["action"] = torch.randn(3, 16, 4, generator=g)
+        batch["action_is_pad"] = torch.zeros(3, 16, dtype=torch.bool)
+        torch.manual_seed(2)
+        losses.append(policy.forward(batch)[0])
+    assert torch.equal(losses[0], losses[1])
+
+
+def test_evaluation_gives_act_one_nfe_and_refuses_more(tmp_path):
+    from lerobot.policies.act.configuration_act import ACTConfig
+
+    from lerobot_onestep.sim.evaluate import evaluate_policy
+
+    with_features(ACTConfig(pretrained_backbone_weights=None)).save_pretrained(tmp_path)
+    with pytest.raises(ValueError, match="num_inference_steps=10"):
+        evaluate_policy(tmp_path, "reach-v3", 1, num_inference_steps=10)
 
 
 @pytest.mark.parametrize("name", ["bogus", "fm", "onestep_flow@x", "fm0", "-bogus"])
@@ -189,6 +325,45 @@ def test_multimodal_track_end_to_end_on_a_tiny_budget(tmp_path):
         assert (figures / name).stat().st_size > 0
     summary = json.loads((figures / "figures.json").read_text())
     assert set(summary["spectra"]) == {"onestep_flow", "diffusion_ddim2"} and len(summary["expert_spectrum"]) == 16
+
+
+@pytest.mark.slow
+def test_act_trains_and_evaluates_through_the_benchmark(tmp_path):
+    """ACT (onestep_flow's chunking and ACT's own) through lerobot-train and evaluate_policy at 1 NFE."""
+    out = tmp_path / "act"
+    args = ["bench", "success", "--tasks", "pointmass-bimodal", "--methods", "act,act_default"]
+    args += ["--steps", "3", "--episodes", "2", "--demos", "4", "--batch-size", "8", "--size", "curve"]
+    args += ["--out", str(out)]
+    run_cli([lerobot_cli("lerobot-onestep"), *args], cwd=tmp_path)
+    rows = json.loads((out / "results.json").read_text())["results"]
+    assert [r["method"] for r in rows] == ["act", "act_default"]
+    for row in rows:
+        assert row["policy_type"] == "act" and row["num_inference_steps"] == 1
+        assert row["n_episodes"] == 2 and sum(row["route_counts"].values()) == 2
+        assert row["n_chunks"] > 0 and row["median_chunk_latency_ms"] > 0
+    config = json.loads((out / "train/pointmass-bimodal/act/checkpoints/last/pretrained_model/config.json").read_text())
+    assert (config["chunk_size"], config["n_action_steps"], config["dim_model"]) == (16, 8, 40)
+    # An episode of the point mass outlasts a chunk: ACT predicted more than one.
+    assert rows[0]["n_chunks"] > rows[0]["n_episodes"]
+
+
+@pytest.mark.slow
+def test_winning_diffusion_trains_and_evaluates_with_both_samplers(tmp_path):
+    out = tmp_path / "win"
+    args = ["bench", "success", "--tasks", "pointmass-bimodal"]
+    args += ["--methods", "diffusion_win16_ddim2,diffusion_win16_ddpm3"]
+    args += ["--steps", "3", "--episodes", "2", "--demos", "4", "--batch-size", "8", "--size", "curve"]
+    args += ["--out", str(out)]
+    run_cli([lerobot_cli("lerobot-onestep"), *args], cwd=tmp_path)
+    rows = json.loads((out / "results.json").read_text())["results"]
+    assert [(r["method"], r["num_inference_steps"]) for r in rows] == [
+        ("diffusion_win16_ddim2", 2), ("diffusion_win16_ddpm3", 3)
+    ]
+    for run, scheduler in (("diffusion_win16_ddim", "DDIM"), ("diffusion_win16_ddpm", "DDPM")):
+        path = out / f"train/pointmass-bimodal/{run}/checkpoints/last/pretrained_model/config.json"
+        config = json.loads(path.read_text())
+        assert config["noise_scheduler_type"] == scheduler and config["down_dims"] == [16, 32, 64]
+        assert config["normalization_mapping"]["ENV"] == "MIN_MAX"
 
 
 def test_resumed_benchmark_reuses_finished_runs_and_evaluations(monkeypatch, tmp_path):

@@ -1,12 +1,17 @@
-"""Latency of one action chunk: onestep_flow at 1, 2, 4 and 10 NFE against LeRobot's Diffusion Policy.
+"""Latency of one action chunk: onestep_flow at 1, 2, 4 and 10 NFE against LeRobot's Diffusion Policy and ACT.
 
 Every number is the median wall time of `predict_action_chunk` (eval mode, torch.no_grad, batch 1,
 after warm-up) on one observation window laid out like LeRobot's Meta-World env: `observation.state`
 (4-d agent position) + `observation.environment_state` (39-d), two observation steps, horizon 16,
 4-d actions. Diffusion Policy needs the environment state (or a camera); onestep_flow gets the same
 inputs. Its U-Net widths are chosen so that its parameter count is within 25% of the CPU-size
-onestep_flow's. The variants being compared are timed round-robin (one call of each in turn), so
-background load affects them alike.
+onestep_flow's, and so is ACT's width (its default layout, `sim.methods.ACT_FEEDFORWARD_RATIO`; ACT reads
+one observation step and decodes the chunk in one forward pass, its VAE encoder idle). The variants being
+compared are timed round-robin (one call of each in turn), so background load affects them alike.
+
+On CUDA (`--device cuda`) every call is synchronised before the clock stops; `--precision bf16` runs
+the chunks under bfloat16 autocast and `--compile` times `torch.compile(policy.predict_action_chunk)`, as
+`lerobot-rollout --use_torch_compile=true` installs it (FLOPs and DiTX calls are counted eagerly).
 
 The onestep_flow latency includes the observation encoder, which runs once per chunk whatever the
 NFE: NFE 1 costs encoder + 1 DiTX call, NFE 10 encoder + 10 calls.
@@ -15,7 +20,7 @@ FLOPs per chunk come from `torch.utils.flop_counter.FlopCounterMode` (matmuls, c
 attention); `roofline_fraction` is the CPU-size NFE-1 chunk's achieved FLOP/s over the FLOP/s this
 machine reaches on a large float32 matmul.
 
-    python -m lerobot_onestep.bench.latency [--quick] [--json PATH]
+    python -m lerobot_onestep.bench.latency [--quick] [--json PATH] [--device cuda] [--precision bf16] [--compile]
 
 Exits with status 1 when a ratio target is missed or an NFE-N chunk does not make exactly N DiTX calls.
 """
@@ -33,10 +38,13 @@ from collections.abc import Callable, Mapping
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from lerobot.policies.act.configuration_act import ACTConfig
+from lerobot.policies.act.modeling_act import ACTPolicy
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
 from ..modeling_onestep_flow import OneStepFlowPolicy
+from ..sim.methods import ACT_FEEDFORWARD_RATIO
 from . import (
     SizeSpec,
     machine_info,
@@ -56,6 +64,7 @@ DIFFUSION_VARIANTS = {"ddpm100": ("DDPM", 100), "ddim10": ("DDIM", 10)}
 PARAM_MATCH_TOLERANCE = 0.25
 TARGETS = {"nfe1_over_nfe10": 0.15, "onestep_over_diffusion100": 0.05}
 MATMUL_SIZE = 2048
+PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
 
 # (warm-up rounds, timed rounds) per group of variants.
 REPEATS = {
@@ -65,6 +74,20 @@ REPEATS = {
 
 
 # ========= timing helpers ============
+
+
+def on_device(fn: Callable[[], object], device: torch.device, precision: str = "fp32") -> Callable[[], object]:
+    """`fn` under `precision`'s autocast (none for fp32), returning only once a CUDA device has finished it."""
+    dtype = PRECISIONS[precision]
+
+    def run() -> object:
+        with torch.autocast(device.type, dtype=dtype, enabled=dtype is not None):
+            out = fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        return out
+
+    return run
 
 
 def round_robin_ms(fns: Mapping[str, Callable[[], object]], warmup: int, repeats: int) -> dict[str, float]:
@@ -87,11 +110,14 @@ def count_flops(fn: Callable[[], object]) -> int:
     return int(counter.get_total_flops())
 
 
-def matmul_flops_per_s(n: int = MATMUL_SIZE, warmup: int = 1, repeats: int = 5) -> float:
-    """FLOP/s of an (n x n) @ (n x n) float32 matmul on this machine (2 n^3 FLOPs), median of `repeats`."""
+def matmul_flops_per_s(
+    n: int = MATMUL_SIZE, warmup: int = 1, repeats: int = 5, device: torch.device = torch.device("cpu"),
+    precision: str = "fp32",
+) -> float:
+    """FLOP/s of an (n x n) @ (n x n) matmul on `device` in `precision` (2 n^3 FLOPs), median of `repeats`."""
     g = torch.Generator().manual_seed(0)
-    a, b = torch.randn(n, n, generator=g), torch.randn(n, n, generator=g)
-    ms = round_robin_ms({"matmul": lambda: a @ b}, warmup, repeats)["matmul"]
+    a, b = (torch.randn(n, n, generator=g).to(device) for _ in range(2))
+    ms = round_robin_ms({"matmul": on_device(lambda: a @ b, device, precision)}, warmup, repeats)["matmul"]
     return 2 * n**3 / (ms / 1e3)
 
 
@@ -135,25 +161,58 @@ def diffusion_down_dims(width: int) -> tuple[int, int, int]:
 
 
 def match_diffusion_width(target_params: int, features: Mapping) -> tuple[tuple[int, ...], int]:
-    """U-Net widths whose parameter count is closest to `target_params`, and that count.
+    """U-Net widths (w, 2w, 4w; w a multiple of 8, GroupNorm's group count) whose parameter count is closest
+    to `target_params`, and that count."""
+    width, count = nearest_width(target_params, lambda w: param_count(build_diffusion(features, diffusion_down_dims(w))))
+    return diffusion_down_dims(width), count
 
-    The count grows about quadratically in the base width w (a multiple of 8, GroupNorm's group count),
-    so one probe gives a guess and its neighbours settle it.
+
+def nearest_width(target_params: int, count_at: Callable[[int], int], probe: int = 64) -> tuple[int, int]:
+    """The multiple of 8 whose `count_at(width)` is closest to `target_params`, and that count.
+
+    Parameter counts grow about quadratically in the width, so one probe gives a guess and its neighbours
+    settle it.
     """
     counts: dict[int, int] = {}
 
     def count(width: int) -> int:
         if width not in counts:
-            counts[width] = param_count(build_diffusion(features, diffusion_down_dims(width)))
+            counts[width] = count_at(width)
         return counts[width]
 
-    probe = 64
     guess = max(8, 8 * round(probe * math.sqrt(target_params / count(probe)) / 8))
     for width in (guess - 8, guess, guess + 8):
         if width >= 8:
             count(width)
     best = min(counts, key=lambda w: abs(counts[w] - target_params))
-    return diffusion_down_dims(best), counts[best]
+    return best, counts[best]
+
+
+def build_act(features: Mapping, dim_model: int, seed: int = 0) -> ACTPolicy:
+    """LeRobot's ACT with onestep_flow's chunking (HORIZON predicted, N_ACTION_STEPS executed), its default
+    layout at width `dim_model`, and no pretrained backbone."""
+    config = ACTConfig(
+        device="cpu",
+        **features,
+        chunk_size=HORIZON,
+        n_action_steps=N_ACTION_STEPS,
+        dim_model=dim_model,
+        dim_feedforward=round(ACT_FEEDFORWARD_RATIO * dim_model),
+        pretrained_backbone_weights=None,
+    )
+    torch.manual_seed(seed)
+    return ACTPolicy(config).eval()
+
+
+def act_inference_params(policy: ACTPolicy) -> int:
+    """ACT's parameters less its VAE encoder's, which only training runs (the latent is zero at inference)."""
+    return sum(p.numel() for name, p in policy.model.named_parameters() if not name.startswith("vae_encoder"))
+
+
+def match_act_width(target_params: int, features: Mapping) -> tuple[int, int]:
+    """ACT's `dim_model` (a multiple of 8, its head count) whose parameter count is closest to
+    `target_params`, and that count."""
+    return nearest_width(target_params, lambda width: param_count(build_act(features, width)))
 
 
 def install_ditx_counter(policy: OneStepFlowPolicy) -> tuple[dict[str, int], Callable[[], None]]:
@@ -201,8 +260,12 @@ def run_latency(
     sizes: SizeSpec | None = None,
     nfes: tuple[int, ...] = NFES,
     diffusion_down_dims_override: tuple[int, ...] | None = None,
+    act_dim_model_override: int | None = None,
     repeats: Mapping[str, tuple[int, int]] | None = None,
     seed: int = 0,
+    device: str = "cpu",
+    precision: str = "fp32",
+    compile: bool = False,
     verbose: bool = True,
 ) -> dict:
     """Measure chunk latency, FLOPs and DiTX calls; see the module docstring for the JSON schema.
@@ -216,17 +279,29 @@ def run_latency(
             {"cpu": tiny, "paper": tiny}.
         nfes: numbers of Euler steps; must contain 1 and 10 for the ratios.
         diffusion_down_dims_override: fixed U-Net widths instead of matching the parameter count.
+        act_dim_model_override: a fixed ACT width instead of matching the parameter count.
         repeats: {"cpu" | "paper" | "matmul": (warm-up, timed)} overriding the mode's defaults.
         seed: seed of the weights and of the observation.
+        device: torch device of the policies ("cpu", "cuda", ...).
+        precision: "fp32", or "bf16" (bfloat16 autocast).
+        compile: time `torch.compile(policy.predict_action_chunk)` of every policy.
         verbose: print progress and the final table.
     """
     log = print if verbose else (lambda *a, **k: None)
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision={precision!r} is invalid: expected one of {sorted(PRECISIONS)}.")
+    device = torch.device(device)
     plan = {**REPEATS["quick" if quick else "full"], **(repeats or {})}
     features = observation_features()
     observation = random_observation(features, 1, N_OBS_STEPS, torch.Generator().manual_seed(seed))
+    observation = {key: value.to(device) for key, value in observation.items()}
+    machine = machine_info()
+    machine["device"] = torch.cuda.get_device_name(device) if device.type == "cuda" else device.type
     result: dict = {
-        "machine": machine_info(),
+        "machine": machine,
         "mode": "quick" if quick else "full",
+        "precision": precision,
+        "compile": compile,
         "observation": {
             "state_dim": STATE_DIM,
             "environment_state_dim": ENV_STATE_DIM,
@@ -245,7 +320,7 @@ def run_latency(
     # 1. onestep_flow at each size; the ratio size is timed together with Diffusion Policy (step 2).
     policies: dict[str, OneStepFlowPolicy] = {}
     for label, overrides in size_specs.items():
-        policy = build_onestep(overrides, features, seed)
+        policy = build_onestep(overrides, features, seed).to(device)
         entry = {
             "model": {k: getattr(policy.config, k) for k in ("n_layers", "dim_model", "n_heads")},
             "params": param_count(policy.model),
@@ -260,18 +335,22 @@ def run_latency(
             if calls[acting] != nfe or calls[idle] != 0:
                 ditx_ok = False
                 log(f"[{label}] NFE {nfe} made {calls} DiTX calls; expected {nfe} on the {acting} model only")
-            entry["flops_per_chunk"][str(nfe)] = count_flops(chunk_at_nfe(policy, observation, nfe))
+            chunk = on_device(chunk_at_nfe(policy, observation, nfe), device, precision)
+            entry["flops_per_chunk"][str(nfe)] = count_flops(chunk)
+        if compile:
+            policy.predict_action_chunk = torch.compile(policy.predict_action_chunk)
         result["onestep_flow"][label] = entry
         log(f"[{label}] {entry['params'] / 1e6:.2f}M params; DiTX calls per chunk {entry['ditx_calls']}")
         if label == ratio_label:
             policies[label] = policy
         else:
             warm, timed = plan["paper"]
-            timings[label] = round_robin_ms({str(n): chunk_at_nfe(policy, observation, n) for n in nfes}, warm, timed)
+            fns = {str(n): on_device(chunk_at_nfe(policy, observation, n), device, precision) for n in nfes}
+            timings[label] = round_robin_ms(fns, warm, timed)
             del policy
             gc.collect()
 
-    # 2. Diffusion Policy at a matched parameter count, timed round-robin with the ratio size.
+    # 2. Diffusion Policy and ACT at a matched parameter count, timed round-robin with the ratio size.
     target = result["onestep_flow"][ratio_label]["params"]
     if diffusion_down_dims_override is None:
         down_dims, diffusion_params = match_diffusion_width(target, features)
@@ -279,9 +358,17 @@ def run_latency(
         down_dims = tuple(diffusion_down_dims_override)
         diffusion_params = param_count(build_diffusion(features, down_dims))
     diffusion = {
-        name: build_diffusion(features, down_dims, kind, steps, seed)
+        name: build_diffusion(features, down_dims, kind, steps, seed).to(device)
         for name, (kind, steps) in DIFFUSION_VARIANTS.items()
     }
+    if act_dim_model_override is None:
+        act_width, act_params = match_act_width(target, features)
+    else:
+        act_width = act_dim_model_override
+        act_params = param_count(build_act(features, act_width))
+    act = build_act(features, act_width, seed).to(device)
+    # ACT reads the current observation only (n_obs_steps 1: no time axis).
+    act_observation = {key: value[:, -1] for key, value in observation.items()}
 
     def diffusion_chunk(policy: DiffusionPolicy) -> Callable[[], torch.Tensor]:
         def run() -> torch.Tensor:
@@ -291,8 +378,20 @@ def run_latency(
 
         return run
 
+    def act_chunk() -> torch.Tensor:
+        with torch.no_grad():
+            return act.predict_action_chunk(act_observation)
+
+    # Same U-Net, 10x the calls: the FLOP counter's dispatch overhead over 100 calls is not worth paying.
+    ddim_flops = count_flops(on_device(diffusion_chunk(diffusion["ddim10"]), device, precision))
+    act_flops = count_flops(on_device(act_chunk, device, precision))
+    if compile:
+        for policy in (*diffusion.values(), act):
+            policy.predict_action_chunk = torch.compile(policy.predict_action_chunk)
     fns = {f"{ratio_label}/{n}": chunk_at_nfe(policies[ratio_label], observation, n) for n in nfes}
     fns.update({name: diffusion_chunk(p) for name, p in diffusion.items()})
+    fns["act"] = act_chunk
+    fns = {name: on_device(fn, device, precision) for name, fn in fns.items()}
     warm, timed = plan["cpu"]
     measured = round_robin_ms(fns, warm, timed)
     timings[ratio_label] = {str(n): measured[f"{ratio_label}/{n}"] for n in nfes}
@@ -303,15 +402,24 @@ def run_latency(
         "params_over_onestep": diffusion_params / target,
         "params_within_25pct": abs(diffusion_params / target - 1) <= PARAM_MATCH_TOLERANCE,
     }
-    # Same U-Net, 10x the calls: the FLOP counter's dispatch overhead over 100 calls is not worth paying.
-    ddim_flops = count_flops(diffusion_chunk(diffusion["ddim10"]))
     result["diffusion"]["flops_per_chunk"] = {"ddim10": ddim_flops, "ddpm100": 10 * ddim_flops}
+    result["act"] = {
+        "ms": measured["act"],
+        "params": act_params,
+        "params_at_inference": act_inference_params(act),
+        "dim_model": act.config.dim_model,
+        "dim_feedforward": act.config.dim_feedforward,
+        "chunk_size": act.config.chunk_size,
+        "params_over_onestep": act_params / target,
+        "params_within_25pct": abs(act_params / target - 1) <= PARAM_MATCH_TOLERANCE,
+        "flops_per_chunk": act_flops,
+    }
     for label in size_specs:
         result["onestep_flow"][label] = {**timings[label], **result["onestep_flow"][label]}
 
     # 3. Machine roofline and ratios (all against the ratio size at NFE 1).
     warm, timed = plan["matmul"]
-    result["matmul_flops_per_s"] = matmul_flops_per_s(warmup=warm, repeats=timed)
+    result["matmul_flops_per_s"] = matmul_flops_per_s(warmup=warm, repeats=timed, device=device, precision=precision)
     ref = result["onestep_flow"][ratio_label]
     nfe1_s = ref["1"] / 1e3
     result["roofline_fraction"] = (ref["flops_per_chunk"]["1"] / nfe1_s) / result["matmul_flops_per_s"]
@@ -319,6 +427,7 @@ def run_latency(
         "nfe1_over_nfe10": ref["1"] / ref["10"],
         "onestep_over_diffusion100": ref["1"] / result["diffusion"]["ddpm100"],
         "onestep_over_diffusion10": ref["1"] / result["diffusion"]["ddim10"],
+        "onestep_over_act": ref["1"] / result["act"]["ms"],
     }
     result["targets"] = {f"{name}<={bound}": result["ratios"][name] <= bound for name, bound in TARGETS.items()}
     result["ditx_calls_ok"] = ditx_ok
@@ -332,7 +441,8 @@ def run_latency(
 def format_table(result: Mapping, nfes: tuple[int, ...] = NFES) -> str:
     m = result["machine"]
     lines = [
-        f"ms per action chunk (median, batch 1, {result['mode']} mode); {m['platform']}, torch {m['torch']}, "
+        f"ms per action chunk (median, batch 1, {result['mode']} mode, {result['precision']}"
+        f"{', compiled' if result['compile'] else ''}); {m['device']}, {m['platform']}, torch {m['torch']}, "
         f"{m['torch_threads']} threads",
         f"{'policy':<24}{'params':>10}" + "".join(f"{'NFE ' + str(n):>10}" for n in nfes),
     ]
@@ -345,6 +455,11 @@ def format_table(result: Mapping, nfes: tuple[int, ...] = NFES) -> str:
     lines.append(
         f"{'diffusion ' + str(tuple(d['down_dims'])):<24}{d['params'] / 1e6:>9.2f}M  DDPM-100 {d['ddpm100']:.2f} ms, "
         f"DDIM-10 {d['ddim10']:.2f} ms (params {d['params_over_onestep']:.2f}x onestep)"
+    )
+    a = result["act"]
+    lines.append(
+        f"{'act (dim ' + str(a['dim_model']) + ')':<24}{a['params'] / 1e6:>9.2f}M  one pass {a['ms']:.2f} ms "
+        f"(params {a['params_over_onestep']:.2f}x onestep, {a['params_at_inference'] / 1e6:.2f}M at inference)"
     )
     lines.append(
         f"matmul {MATMUL_SIZE}^3: {result['matmul_flops_per_s'] / 1e9:.1f} GFLOP/s; roofline fraction at NFE 1: "
@@ -363,10 +478,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="CPU size only, few repeats; under a minute.")
     parser.add_argument("--json", default=None, help="Write the result as JSON here.")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice).")
+    parser.add_argument("--device", default="cpu", help="torch device, e.g. cuda (default cpu).")
+    parser.add_argument("--precision", default="fp32", choices=sorted(PRECISIONS), help="fp32 or bf16 autocast.")
+    parser.add_argument("--compile", action="store_true", help="time torch.compile(predict_action_chunk).")
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    result = run_latency(quick=args.quick, json_path=args.json)
+    result = run_latency(
+        quick=args.quick, json_path=args.json, device=args.device, precision=args.precision, compile=args.compile
+    )
     failed = [name for name, ok in result["targets"].items() if not ok]
     if not result["ditx_calls_ok"]:
         failed.append("NFE N != N DiTX calls")

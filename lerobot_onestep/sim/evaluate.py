@@ -32,6 +32,9 @@ from .demos import DEMO_INFO_FILE
 from .tasks import get_task
 
 DEFAULT_EVAL_SEED_START = 1000  # lerobot-eval's default seed, far above the demo seeds 0, 1, ...
+# Policy types that decode an action chunk in one forward pass and so have no num_inference_steps setting:
+# asking them for 1 NFE is what they do; asking for more is an error.
+ONE_PASS_POLICY_TYPES = frozenset({"act"})
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -253,7 +256,8 @@ def evaluate_policy(
         seed_start: First evaluation seed.
         obs_type: "state", "pixels_state" or "pointcloud_state"; default: from the policy's inputs
             (cameras: pixels_state, `observation.point_cloud`: pointcloud_state).
-        num_inference_steps: Override of the policy config's `num_inference_steps` (NFE), e.g. 1 or 10.
+        num_inference_steps: Override of the policy config's `num_inference_steps` (NFE), e.g. 1 or 10; a
+            policy of ONE_PASS_POLICY_TYPES accepts 1 only.
         episode_length: Steps before an episode counts as a failure; default the env's horizon.
         exclude_seeds: More seeds to refuse.
         device: Torch device; default the checkpoint's, or "cpu" when CUDA is unavailable.
@@ -262,7 +266,8 @@ def evaluate_policy(
         return_trajectories: Keep each episode's states and actions (see `evaluate_loaded_policy`).
 
     Returns:
-        `evaluate_loaded_policy`'s summary plus `checkpoint`, `policy_type` and `num_inference_steps`.
+        `evaluate_loaded_policy`'s summary plus `checkpoint`, `policy_type` and `num_inference_steps` (1 for
+        ONE_PASS_POLICY_TYPES).
     """
     checkpoint_dir = Path(checkpoint_dir)
     if n_episodes < 1:
@@ -275,7 +280,8 @@ def evaluate_policy(
     if device is None:
         device = policy_cfg.device if torch.cuda.is_available() else "cpu"
     policy_cfg.device = device
-    if num_inference_steps is not None:
+    one_pass = policy_cfg.type in ONE_PASS_POLICY_TYPES and not hasattr(policy_cfg, "num_inference_steps")
+    if num_inference_steps is not None and not (one_pass and num_inference_steps == 1):
         if not hasattr(policy_cfg, "num_inference_steps"):
             raise ValueError(
                 f"num_inference_steps={num_inference_steps} was given but policy type {policy_cfg.type!r} has no "
@@ -326,7 +332,7 @@ def evaluate_policy(
     return {
         "checkpoint": str(checkpoint_dir),
         "policy_type": policy_cfg.type,
-        "num_inference_steps": getattr(policy_cfg, "num_inference_steps", None),
+        "num_inference_steps": 1 if one_pass else getattr(policy_cfg, "num_inference_steps", None),
         **result,
         "task": task,
     }

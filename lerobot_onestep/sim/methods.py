@@ -54,15 +54,65 @@ DIFFUSION_FLAGS = (
     "--policy.num_inference_steps=10",
     "--policy.push_to_hub=false",
 )
+# LeRobot's diffusion policy sized to succeed rather than to match onestep_flow ("diffusion_winW_*",
+# U-Net down_dims W/2W/4W, W = 128 unless named): 128/256/512 reached 25% on push-v3 after 1,000 steps at
+# batch 64 in an earlier measurement (issue 15). LeRobot's diffusion config leaves the environment state
+# (FeatureType.ENV) unnormalised; onestep_flow min-max scales it, so this baseline does too. The
+# training loss does not depend on the noise scheduler (DDPM and DDIM add noise alike), but the
+# scheduler type is a config field that evaluation does not override: DDIM and DDPM are one run each.
+DIFFUSION_WIN_WIDTH = 128
+DIFFUSION_WIN_BASE_FLAGS = (
+    "--policy.type=diffusion",
+    "--policy.horizon=16",
+    "--policy.n_action_steps=8",
+    "--policy.normalization_mapping={VISUAL: MEAN_STD, STATE: MIN_MAX, ENV: MIN_MAX, ACTION: MIN_MAX}",
+    "--policy.push_to_hub=false",
+)
+# The sampler of each scheduler type and the number of steps it is trained with in its config (the NFE of a
+# method only changes evaluation, so that ddim10 and ddim5 share one run).
+DIFFUSION_SCHEDULERS = {"ddim": ("DDIM", 10), "ddpm": ("DDPM", 100)}
+# LeRobot's ACT (`--policy.type=act`): a CVAE-trained transformer that decodes a chunk in one forward pass
+# (the latent is zero at inference). With onestep_flow's chunking (16 predicted, 8 executed) for "act";
+# "act_default" keeps ACT's own 100 / 100. Its environment state is normalised like its state (mean/std;
+# LeRobot's ACT config leaves FeatureType.ENV unnormalised), and its ResNet (built only with cameras) is
+# trained from scratch like the other methods' instead of downloading ImageNet weights.
+ACT_FLAGS = (
+    "--policy.type=act",
+    "--policy.normalization_mapping={VISUAL: MEAN_STD, STATE: MEAN_STD, ENV: MEAN_STD, ACTION: MEAN_STD}",
+    "--policy.pretrained_backbone_weights=null",
+    "--policy.push_to_hub=false",
+)
+ACT_CHUNK_FLAGS = ("--policy.chunk_size=16", "--policy.n_action_steps=8")
+# ACT's layout (4 encoder, 1 decoder, 4 VAE-encoder layers, 8 heads) at the width whose parameter count is
+# nearest the DiTX of each size, its feed-forward layers as much wider as in its default (512 / 3200);
+# counted with ACTPolicy on the state features above and a 16-step chunk, all parameters (about 43% of them
+# are the VAE encoder, used in training only). ACT's default width 512 has 40.2M.
+#   cpu:   dim_model 208 (6.66M; DiTX 4x256 6.9M)   bench: 112 (1.95M; DiTX 4x128 1.8M)
+#   curve: 40 (0.26M; DiTX 2x64 0.24M)
+ACT_FEEDFORWARD_RATIO = 3200 / 512
+
+
+def act_width_flags(dim_model: int) -> tuple[str, str]:
+    """lerobot-train flags of an ACT `dim_model` wide, its feed-forward ACT_FEEDFORWARD_RATIO times that."""
+    return (f"--policy.dim_model={dim_model}", f"--policy.dim_feedforward={round(ACT_FEEDFORWARD_RATIO * dim_model)}")
+
+
+ACT_SIZES = {"cpu": act_width_flags(208), "bench": act_width_flags(112), "curve": act_width_flags(40)}
 # Below this many steps a run counts as a CPU budget (see `short_run_flags`).
 SHORT_RUN_STEPS = 20_000
 SHORT_RUN_LR = 2e-4
+# ACT trains at a constant learning rate (no schedule, no warm-up), 1e-5 by default for LeRobot's 100k-step
+# runs; a short run uses ten times that, below onestep_flow's SHORT_RUN_LR, which it reaches after a warm-up.
+ACT_SHORT_RUN_LR = 1e-4
 METHOD_HELP = (
     "onestep_flow (the config's defaults, 1 NFE), onestep_flow_paper (the paper's RCAF target), "
     "onestep_flow_flowmap (model anchor, direct form, query coverage), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
     "consistency target, 1 NFE), +rcaf / +dtfc / +cfm (plain FM plus one switch, 1 NFE), -rcaf / -dtfc / "
     "-cfm (the full objective less one switch, 1 NFE), diffusion_ddimN "
-    "(LeRobot diffusion, N DDIM steps); append @N to evaluate at N NFE instead"
+    "(LeRobot diffusion matched to onestep_flow's size, N DDIM steps: the latency baseline), diffusion_win_ddimN / "
+    "diffusion_win_ddpmN (LeRobot diffusion sized to succeed, U-Net 128/256/512, N DDIM or DDPM steps; "
+    "diffusion_winW_* for W/2W/4W), act (LeRobot ACT at onestep_flow's size and chunking 16/8, one forward "
+    "pass), act_default (the same with ACT's chunking 100/100); append @N to evaluate at N NFE instead"
 )
 
 
@@ -92,6 +142,7 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
     if size not in SIZES:
         raise ValueError(f"Unknown model size {size!r}; expected one of {sorted(SIZES)}.")
     base, at, nfe_text = name.strip().partition("@")
+    unsized: tuple[str, ...] = ()  # flags that stay the same at every size
     if at and not nfe_text.isdigit():
         raise ValueError(f"Method {name!r}: the part after '@' must be a number of inference steps.")
     if base == "onestep_flow":
@@ -121,13 +172,34 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         run, flags, nfe = f"onestep_flow{base}", (*ONESTEP_FLAGS, f"--policy.{switch}=false"), 1
     elif match := re.fullmatch(r"diffusion_ddim(\d+)", base):
         run, flags, nfe = "diffusion_ddim", DIFFUSION_FLAGS, int(match.group(1))
+    elif match := re.fullmatch(r"diffusion_win(\d*)_(ddim|ddpm)(\d+)", base):
+        width = int(match.group(1) or DIFFUSION_WIN_WIDTH)
+        if width < 8 or width % 8:
+            raise ValueError(
+                f"Method {name!r}: the U-Net base width must be a positive multiple of 8 (its GroupNorm's "
+                f"8 groups); got {width}."
+            )
+        scheduler, train_steps = DIFFUSION_SCHEDULERS[match.group(2)]
+        run = f"diffusion_win{width}_{match.group(2)}"
+        flags = (
+            *DIFFUSION_WIN_BASE_FLAGS,
+            f"--policy.noise_scheduler_type={scheduler}",
+            f"--policy.num_inference_steps={train_steps}",
+        )
+        unsized = (f"--policy.down_dims=[{width},{2 * width},{4 * width}]",)
+        nfe = int(match.group(3))
+    elif base in ("act", "act_default"):
+        run, flags, nfe = base, (*ACT_FLAGS, *(ACT_CHUNK_FLAGS if base == "act" else ())), 1
+        unsized = ACT_SIZES[size]
     else:
         raise ValueError(f"Unknown benchmark method {name!r}; expected one of: {METHOD_HELP}.")
-    flags = _sized(flags, size)
+    flags = (*_sized(flags, size), *unsized)
     if at:
         nfe = int(nfe_text)
     if nfe < 1:
         raise ValueError(f"Method {name!r}: the number of inference steps must be >= 1; got {nfe}.")
+    if base in ("act", "act_default") and nfe != 1:
+        raise ValueError(f"Method {name!r}: ACT decodes a chunk in one forward pass; expected 1 NFE, got {nfe}.")
     return Method(name=name.strip(), run=run, train_flags=tuple(flags), num_inference_steps=nfe)
 
 
@@ -153,6 +225,7 @@ def short_run_flags(method: Method, steps: int) -> tuple[str, ...]:
     which is tuned for 100k+ steps: on reach-v3 with 30 demos and 1000 steps it took 1-NFE success
     from 0.84 to 0.94 (50 episodes each). (Its LR schedule is scaled to the run by LeRobot already.)
     diffusion: LeRobot's 500 warm-up steps are capped at 5% of the run; its learning rate is kept.
+    act: runs shorter than SHORT_RUN_STEPS use ACT_SHORT_RUN_LR (the backbone's too, for cameras).
     """
     if method.policy_type == "onestep_flow":
         flags = [f"--policy.freq_warmup_steps={steps // 5}"]
@@ -161,6 +234,8 @@ def short_run_flags(method: Method, steps: int) -> tuple[str, ...]:
         return tuple(flags)
     if method.policy_type == "diffusion":
         return (f"--policy.scheduler_warmup_steps={min(500, steps // 20)}",)
+    if method.policy_type == "act" and steps < SHORT_RUN_STEPS:
+        return (f"--policy.optimizer_lr={ACT_SHORT_RUN_LR}", f"--policy.optimizer_lr_backbone={ACT_SHORT_RUN_LR}")
     return ()
 
 
