@@ -125,8 +125,9 @@ def _add_bench_parser(subparsers) -> None:
         "--size",
         default="cpu",
         choices=["cpu", "bench", "curve"],
-        help="model size of every method: cpu (DiTX 4x256, 6.9M) or bench (DiTX 4x128, 1.8M), diffusion matched, "
-        "or curve (DiTX 2x64, 0.24M: 10,000-step learning curves on a CPU); default cpu",
+        help="model size of every method: cpu (DiTX 4x256, 6.9M) or bench (DiTX 4x128, 1.8M), diffusion_ddimN and "
+        "act matched, or curve (DiTX 2x64, 0.24M: 10,000-step learning curves on a CPU; act matched); "
+        "diffusion_win* keeps its U-Net at every size; default cpu",
     )
     s.add_argument("--out", default="outputs/bench_success", help="output directory (default outputs/bench_success)")
 

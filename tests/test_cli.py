@@ -218,7 +218,7 @@ def test_diffusion_training_loss_does_not_depend_on_the_sampler():
     assert torch.equal(losses[0], losses[1])
 
 
-def test_evaluation_gives_act_one_nfe_and_refuses_more(tmp_path):
+def test_evaluation_refuses_act_more_than_its_one_forward_pass(tmp_path):
     from lerobot.policies.act.configuration_act import ACTConfig
 
     from lerobot_onestep.sim.evaluate import evaluate_policy
