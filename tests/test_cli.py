@@ -131,7 +131,7 @@ def test_act_methods_take_onestep_flows_chunking_or_acts_own_and_one_nfe():
     assert (config.chunk_size, config.n_action_steps, config.n_obs_steps) == (16, 8, 1)
     assert (default_config.chunk_size, default_config.n_action_steps) == (100, 100)  # ACT's defaults
     for c in (config, default_config):
-        assert c.dim_model == 112 and c.dim_feedforward == 700 and not c.push_to_hub
+        assert c.dim_model == 104 and c.dim_feedforward == 650 and not c.push_to_hub
         assert c.pretrained_backbone_weights is None  # no ImageNet download; trained from scratch like the rest
         # LeRobot's ACT would leave the environment state unnormalised.
         assert c.normalization_mapping["ENV"] == NormalizationMode.MEAN_STD
@@ -155,7 +155,7 @@ def test_act_has_about_the_parameters_of_onestep_flows_ditx_at_each_size(size):
     act = param_count(ACTPolicy(with_features(policy_config(resolve_method("act", size)))))
     onestep_config = with_features(policy_config(resolve_method("onestep_flow", size)))
     ditx = param_count(OneStepFlowPolicy(onestep_config).model)
-    assert abs(act / ditx - 1) <= 0.15, (size, act, ditx)
+    assert abs(act / ditx - 1) <= 0.05, (size, act, ditx)
 
 
 def test_winning_diffusion_keeps_its_unet_at_every_size_and_names_its_sampler():

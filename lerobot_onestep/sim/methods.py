@@ -55,7 +55,7 @@ DIFFUSION_FLAGS = (
     "--policy.push_to_hub=false",
 )
 # LeRobot's diffusion policy sized to succeed rather than to match onestep_flow ("diffusion_winW_*",
-# U-Net down_dims W/2W/4W, W = 128 unless named): 128/256/512 reached 25% on push-v3 after 1,000 steps at
+# U-Net down_dims W/2W/4W, W = 128 unless named; 16.6M parameters at 128): 128/256/512 reached 25% on push-v3 after 1,000 steps at
 # batch 64 in an earlier measurement (issue 15). LeRobot's diffusion config leaves the environment state
 # (FeatureType.ENV) unnormalised; onestep_flow min-max scales it, so this baseline does too. The
 # training loss does not depend on the noise scheduler (DDPM and DDIM add noise alike), but the
@@ -85,10 +85,11 @@ ACT_FLAGS = (
 ACT_CHUNK_FLAGS = ("--policy.chunk_size=16", "--policy.n_action_steps=8")
 # ACT's layout (4 encoder, 1 decoder, 4 VAE-encoder layers, 8 heads) at the width whose parameter count is
 # nearest the DiTX of each size, its feed-forward layers as much wider as in its default (512 / 3200);
-# counted with ACTPolicy on the state features above and a 16-step chunk, all parameters (about 43% of them
-# are the VAE encoder, used in training only). ACT's default width 512 has 40.2M.
-#   cpu:   dim_model 208 (6.66M; DiTX 4x256 6.9M)   bench: 112 (1.95M; DiTX 4x128 1.8M)
-#   curve: 40 (0.26M; DiTX 2x64 0.24M)
+# counted with ACTPolicy on the state features above and a 16-step chunk, all parameters (43% of them are
+# the VAE encoder, used in training only), against OneStepFlowPolicy.model. ACT's default (width 512) has 40.2M.
+#   cpu:   dim_model 208: 6,660,072 (DiTX 4x256: 6,919,172)
+#   bench: dim_model 104: 1,680,630 (DiTX 4x128: 1,755,652)
+#   curve: dim_model 40:    256,038 (DiTX 2x64:    244,228)
 ACT_FEEDFORWARD_RATIO = 3200 / 512
 
 
@@ -97,7 +98,8 @@ def act_width_flags(dim_model: int) -> tuple[str, str]:
     return (f"--policy.dim_model={dim_model}", f"--policy.dim_feedforward={round(ACT_FEEDFORWARD_RATIO * dim_model)}")
 
 
-ACT_SIZES = {"cpu": act_width_flags(208), "bench": act_width_flags(112), "curve": act_width_flags(40)}
+ACT_SIZES = {"cpu": act_width_flags(208), "bench": act_width_flags(104), "curve": act_width_flags(40)}
+
 # Below this many steps a run counts as a CPU budget (see `short_run_flags`).
 SHORT_RUN_STEPS = 20_000
 SHORT_RUN_LR = 2e-4
