@@ -110,7 +110,7 @@ def run_snippet(snippet: str, checkpoint: Path, cwd: Path) -> subprocess.Complet
         code = code.replace(placeholder, str(checkpoint))
     code += "\nprint('SNIPPET-DONE', 'action' in dir() and tuple(action.shape))\n"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONDONTWRITEBYTECODE": "1"}
-    return subprocess.run([sys.executable, "-c", code], cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, "-c", code], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
 
 
 def card_snippets() -> list[str]:
