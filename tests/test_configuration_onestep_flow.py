@@ -73,6 +73,12 @@ def test_delta_indices():
     [
         ("anchor_ratio", 0.0),
         ("anchor_ratio", 1.0),
+        ("rcaf_anchor", "teacher"),
+        ("rcaf_form", "closed_form"),
+        ("rcaf_anchor_warmup_steps", -1),
+        ("rcaf_query_fraction", 1.5),
+        ("rcaf_query_fraction", -0.1),
+        ("cfm_negatives", "random"),
         ("anchor_ratio", -0.2),
         ("recursive_steps", 0),
         ("residual_clamp", 0.0),
@@ -202,3 +208,10 @@ def test_validate_features_rejects_bad_point_clouds(shape, overrides, message):
 def test_validate_features_rejects_a_point_cloud_typed_as_environment_state():
     with pytest.raises(ValueError, match="must be a STATE feature"):
         point_cloud_config((512, 3), feature_type=FeatureType.ENV).validate_features()
+
+
+def test_defaults_are_the_papers_rcaf_target_and_cfm_negatives():
+    cfg = OneStepFlowConfig()
+    assert (cfg.rcaf_anchor, cfg.rcaf_form, cfg.rcaf_query_fraction, cfg.cfm_negatives) == (
+        "data", "residual", 0.0, "rolled_target"
+    )

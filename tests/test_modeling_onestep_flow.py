@@ -521,3 +521,51 @@ def test_point_cloud_policy_save_load_roundtrip(cloud_features, tmp_path):
     torch.testing.assert_close(
         loaded.predict_action_chunk(frame, noise=noise), policy.predict_action_chunk(frame, noise=noise), rtol=0, atol=0
     )
+
+
+def _captured_rcaf_calls(policy, monkeypatch, batch_size: int = 16) -> dict:
+    captured = {}
+    original = losses.rcaf_target
+
+    def spy(teacher, x0, x1, t_start, span, **kwargs):
+        captured.update(t_start=t_start.clone(), span=span.clone(), **kwargs)
+        return original(teacher, x0, x1, t_start, span, **kwargs)
+
+    monkeypatch.setattr(losses, "rcaf_target", spy)
+    _, info = policy.forward(make_batch(batch_size=batch_size))
+    captured["info"] = info
+    return captured
+
+
+def test_query_fraction_puts_the_consistency_part_at_the_inference_query(features, monkeypatch):
+    at_query = _captured_rcaf_calls(make_policy(features, rcaf_query_fraction=1.0), monkeypatch)
+    assert torch.equal(at_query["t_start"], torch.zeros_like(at_query["t_start"]))
+    assert torch.equal(at_query["span"], torch.ones_like(at_query["span"]))
+    paper = _captured_rcaf_calls(make_policy(features), monkeypatch)
+    assert not bool((paper["span"] == 1.0).any())
+
+
+def test_flowmap_recipe_reaches_the_target_and_logs_its_diagnostics(features, monkeypatch):
+    policy = make_policy(features, rcaf_anchor="model", rcaf_form="direct")
+    call = _captured_rcaf_calls(policy, monkeypatch)
+    assert (call["anchor"], call["form"], call["anchor_weight"]) == ("model", "direct", 1.0)
+    info = call["info"]
+    assert {"rcaf_anchor_gap_rms", "rcaf_target_rms", "loss_rcaf"} <= set(info)
+    assert "rcaf_xi_max" not in info  # the direct form has no residual
+    paper = _captured_rcaf_calls(make_policy(features), monkeypatch)["info"]
+    assert {"rcaf_xi_max", "rcaf_xi_clamped_frac"} <= set(paper) and "rcaf_anchor_gap_rms" not in paper
+
+
+def test_scheduled_anchor_weight_follows_the_optimizer_step(features, monkeypatch):
+    policy = make_policy(features, rcaf_anchor="scheduled", rcaf_anchor_warmup_steps=4)
+    assert policy.anchor_weight() == 0.0
+    policy.optimizer_step.fill_(2)
+    assert _captured_rcaf_calls(policy, monkeypatch)["anchor_weight"] == 0.5
+    policy.optimizer_step.fill_(10)
+    assert policy.anchor_weight() == 1.0
+
+
+def test_shared_noise_cfm_engages_its_hinge(features):
+    policy = make_policy(features, cfm_negatives="shared_noise", cfm_margin=10.0)
+    _, info = policy.forward(make_batch(batch_size=16))
+    assert info["cfm_hinge_active_frac"] == 1.0
