@@ -181,6 +181,8 @@ def plot_learning_curves(rows: Sequence[dict[str, Any]], path: str | Path, title
             axes[i, j].set_xlabel("training steps")
         if multimodal:
             axes[1, j].set_ylabel("mode commitment")
+            if not any("mode_commitment" in r for r in rows if r["task"] == task):
+                axes[1, j].axis("off")  # a unimodal task has no routes to commit to
     axes[0, 0].legend(fontsize=7, loc="lower right")
     fig.suptitle(title)
     fig.tight_layout()
