@@ -67,8 +67,10 @@ def test_analysis_reports_the_blend_of_the_paper_and_maniflow() -> None:
     assert rows["exact flow map"]["mode_commitment"] == 1.0
     assert rows["model anchor, direct form (rho=0.2)"]["mode_commitment"] == 1.0
     assert rows["ManiFlow"]["mode_commitment"] == 0.0
-    paper = rows["RCAF, the paper (data anchor, rho=0.2)"]["mode_commitment"]
+    paper = rows["the paper's fixed point (data anchor, rho=0.2)"]["mode_commitment"]
     assert paper < 0.95
     # A smaller anchor step carries less of x1 into the tail: commitment grows as rho shrinks.
-    assert rows["RCAF, the paper (data anchor, rho=0.05)"]["mode_commitment"] >= paper
+    assert rows["the paper's fixed point (data anchor, rho=0.05)"]["mode_commitment"] >= paper
+    # The flow map is no fixed point of the paper's residual target: one step moves it off the modes.
+    assert rows["the paper's residual target, one step from the flow map (rho=0.2)"]["rms_to_flow_map"] > 0.1
     assert "| ManiFlow | 0.00 | 1.00 |" in fixed_point.markdown(result)

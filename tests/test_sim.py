@@ -197,6 +197,10 @@ def test_wilson_interval_matches_hand_computed_values():
     low, high = wilson_interval(5, 10)
     assert low == pytest.approx(0.23659, abs=1e-5) and high == pytest.approx(0.76341, abs=1e-5)
     assert wilson_interval(0, 0) == (0.0, 1.0)
+    # All or none: the bound at that end is exact, so an error bar is never negative (100/100 gave
+    # 0.9999999999999999 before, and matplotlib refused the plot).
+    for n in (7, 50, 100, 300):
+        assert wilson_interval(n, n)[1] == 1.0 and wilson_interval(0, n)[0] == 0.0
 
 
 def test_policy_that_never_succeeds_scores_zero():

@@ -8,8 +8,8 @@ average over the data ``x1``: the one-step prediction is ``x0 + E_{x1}[v_target(
 module computes that average with an *exact* teacher (the closed-form marginal velocity of the OT
 path for Gaussian-mixture data, and its flow map by fine RK4 integration), for every target variant of
 `losses.rcaf_target` and for ManiFlow's, and reports how often the prediction commits to a mode of
-the data rather than landing between modes (a blend). The exact flow map commits for every noise
-draw; anything else is a bias of the target itself, present however long one trains.
+the data rather than landing between modes (a blend) or past one. The exact flow map commits for every
+noise draw; anything else is a bias of the target itself, present however long one trains.
 """
 
 from __future__ import annotations
@@ -107,11 +107,16 @@ def bimodal_chunks(horizon: int = 16, action_dim: int = 2, separation: float = 0
     return GaussianMixture(torch.stack([left, right]), torch.tensor([0.5, 0.5], dtype=torch.float64), sigma)
 
 
-# Targets compared: (label, kind, keyword arguments of `losses.rcaf_target`).
+# Targets compared: (label, kind, keyword arguments of `losses.rcaf_target`). With the exact teacher,
+# the direct form's value is the target's self-consistent fixed point (v_long = rho v_anchor + D_rec / dt
+# once the student is the teacher); the residual form's value is one regression step taken from the
+# exact flow map, which shows whether the flow map is a fixed point at all (and, for the paper's anchor,
+# how the gain k = 1 / rho pushes it away).
 TARGETS: tuple[tuple[str, str, dict], ...] = (
-    ("RCAF, the paper (data anchor, rho=0.05)", "rcaf", {"anchor_ratio": 0.05}),
-    ("RCAF, the paper (data anchor, rho=0.1)", "rcaf", {"anchor_ratio": 0.1}),
-    ("RCAF, the paper (data anchor, rho=0.2)", "rcaf", {"anchor_ratio": 0.2}),
+    ("the paper's fixed point (data anchor, rho=0.05)", "rcaf", {"anchor_ratio": 0.05, "form": "direct"}),
+    ("the paper's fixed point (data anchor, rho=0.1)", "rcaf", {"anchor_ratio": 0.1, "form": "direct"}),
+    ("the paper's fixed point (data anchor, rho=0.2)", "rcaf", {"anchor_ratio": 0.2, "form": "direct"}),
+    ("the paper's residual target, one step from the flow map (rho=0.2)", "rcaf", {"anchor_ratio": 0.2}),
     ("ManiFlow", "maniflow", {}),
     ("model anchor, residual form (rho=0.2)", "rcaf", {"anchor_ratio": 0.2, "anchor": "model"}),
     ("model anchor, direct form (rho=0.2)", "rcaf", {"anchor_ratio": 0.2, "anchor": "model", "form": "direct"}),
@@ -163,7 +168,7 @@ def analyse(
 
     A prediction *commits* when its RMS distance to the nearest mode mean is below `commit_radius`
     (default 3 sigma of the data: a sample of the data lies that close with overwhelming probability);
-    otherwise it is a *blend*. Also reported: the RMS distance to the exact flow map of the same noise.
+    otherwise it is *off-mode*: a blend between the modes, or an overshoot past one. Also reported: the RMS distance to the exact flow map of the same noise.
     `flow_steps` RK4 steps integrate the exact flow map and the teacher's long spans.
     """
     data = bimodal_chunks()
@@ -179,7 +184,7 @@ def analyse(
         return {
             "target": label,
             "mode_commitment": committed.double().mean().item(),
-            "blend_fraction": 1.0 - committed.double().mean().item(),
+            "off_mode_fraction": 1.0 - committed.double().mean().item(),
             "rms_to_flow_map": (prediction - exact).square().mean(dim=(1, 2)).sqrt().mean().item(),
         }
 
@@ -206,12 +211,12 @@ def analyse(
 
 def markdown(result: dict) -> str:
     lines = [
-        "| target at (t_s, dt) = (0, 1) | mode commitment | blend fraction | RMS distance to the flow map |",
+        "| target at (t_s, dt) = (0, 1) | mode commitment | off-mode fraction | RMS distance to the flow map |",
         "| --- | --- | --- | --- |",
     ]
     for r in result["rows"]:
         lines.append(
-            f"| {r['target']} | {r['mode_commitment']:.2f} | {r['blend_fraction']:.2f} | {r['rms_to_flow_map']:.3f} |"
+            f"| {r['target']} | {r['mode_commitment']:.2f} | {r['off_mode_fraction']:.2f} | {r['rms_to_flow_map']:.3f} |"
         )
     return "\n".join(lines)
 
@@ -227,7 +232,7 @@ def plot(result: dict, path: str | Path, n_noise: int = 60, seed: int = 0) -> No
     gen = torch.Generator().manual_seed(seed)
     x0 = torch.randn((n_noise, *data.means.shape[1:]), generator=gen, dtype=torch.float64)
     panels = [("exact flow map", None, {})] + [
-        t for t in TARGETS if t[0].endswith("rho=0.2)") or t[1] == "maniflow"
+        t for t in TARGETS if "rho=0.2)" in t[0] or t[1] == "maniflow"
     ]
     fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.0), sharey=True)
     steps = torch.arange(data.means.shape[1])

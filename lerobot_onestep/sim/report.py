@@ -76,7 +76,8 @@ def plot_success(rows: Sequence[dict[str, Any]], path: str | Path, title: str = 
             heights.append(r["success_rate"])
             errors[0].append(r["success_rate"] - low)
             errors[1].append(high - r["success_rate"])
-        ax.bar(xs, heights, width=width * 0.95, yerr=np.array(errors), capsize=3, label=method)
+        # clip: a Wilson bound of exactly 0 or 1 can come back a rounding error past the rate
+        ax.bar(xs, heights, width=width * 0.95, yerr=np.clip(np.array(errors), 0, None), capsize=3, label=method)
     ax.set_xticks(range(len(tasks)), tasks)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (95% CI)")
@@ -168,8 +169,8 @@ def plot_learning_curves(rows: Sequence[dict[str, Any]], path: str | Path, title
                 continue
             steps = [r.get("step", 0) for r in points]
             success = [r["success_rate"] for r in points]
-            low = [r["success_rate"] - r["success_ci95"][0] for r in points]
-            high = [r["success_ci95"][1] - r["success_rate"] for r in points]
+            low = [max(0.0, r["success_rate"] - r["success_ci95"][0]) for r in points]
+            high = [max(0.0, r["success_ci95"][1] - r["success_rate"]) for r in points]
             axes[0, j].errorbar(steps, success, yerr=[low, high], marker="o", capsize=3, label=method)
             if multimodal and all("mode_commitment" in r for r in points):
                 axes[1, j].plot(steps, [r["mode_commitment"] for r in points], marker="o", label=method)
