@@ -282,4 +282,13 @@ def test_lerobot_train_on_a_point_cloud_dataset(point_cloud_dataset, tmp_path):
     policy = get_policy_class("onestep_flow").from_pretrained(ckpt)
     assert policy.config.point_cloud_hidden_dims == (16, 32)
     assert OBS_POINT_CLOUD in policy.model.encoder.input_keys
-    assert OBS_POINT_CLOUD not in (ckpt / "policy_preprocessor.json").read_text()
+    # The normaliser carries no statistics for the cloud (the input check step does name it, with its shape).
+    import json
+
+    steps = json.loads((ckpt / "policy_preprocessor.json").read_text())["steps"]
+    normaliser = [step for step in steps if "normalizer" in step.get("registry_name", "")]
+    assert normaliser and all(OBS_POINT_CLOUD not in json.dumps(step) for step in normaliser)
+    stats_files = [p for p in ckpt.glob("policy_preprocessor*.safetensors")]
+    from safetensors.torch import load_file
+
+    assert all(not any(k.startswith(OBS_POINT_CLOUD) for k in load_file(f)) for f in stats_files)
