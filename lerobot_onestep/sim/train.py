@@ -159,7 +159,7 @@ def train_policy(
                         stopped.set()
                         process.terminate()
                         return
-                    stopped.wait(1.0)
+                    stopped.wait(0.2)
 
             threading.Thread(target=stop_when_saved, daemon=True).start()
         logged_every = next((int(arg.split("=", 1)[1]) for arg in command if arg.startswith("--log_freq=")), None)
