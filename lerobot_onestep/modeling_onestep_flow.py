@@ -408,6 +408,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                 t_s = (1 - span) * torch.rand(n_cons, generator=gen, device=device)
                 # Query coverage: a share of the part sits exactly at (t_s, span) = (0, 1), the only point
                 # 1-NFE inference queries (uniform spans and starts reach it with probability 0).
+                anchor_weight = self.anchor_weight()
                 at_query = torch.rand(n_cons, generator=gen, device=device) < cfg.rcaf_query_fraction
                 span = torch.where(at_query, torch.ones_like(span), span)
                 t_s = torch.where(at_query, torch.zeros_like(t_s), t_s)
@@ -422,7 +423,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                     residual_clamp=cfg.residual_clamp,
                     anchor=cfg.rcaf_anchor,
                     form=cfg.rcaf_form,
-                    anchor_weight=self.anchor_weight(),
+                    anchor_weight=anchor_weight,
                 )
                 x_s, v_target_c = rcaf.x_start, rcaf.v_target
                 if rcaf.xi is not None:
@@ -434,7 +435,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                     # part of x1 the paper's anchor would have carried into the tail.
                     gap = (rcaf.v_anchor - (x1_c - x0_c)).square().mean().sqrt()
                     info["rcaf_anchor_gap_rms"] = gap.item()
-                    info["rcaf_anchor_weight"] = self.anchor_weight()
+                    info["rcaf_anchor_weight"] = anchor_weight
                 info["rcaf_target_rms"] = v_target_c.square().mean().sqrt().item()
             else:
                 grid = torch.tensor(MANIFLOW_TIME_GRID, device=device)

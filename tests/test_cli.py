@@ -303,15 +303,21 @@ def test_bench_success_rejects_unknown_tasks_before_doing_work(capsys):
     assert "nope-task" in capsys.readouterr().err
 
 
+def tiny_point_mass_bench(tmp_path, name: str, methods: str, size: str) -> tuple:
+    """`lerobot-onestep bench success` on the point mass at a tiny budget (3 steps, 2 episodes, 4 demos,
+    batch 8); returns its output directory and its result rows."""
+    out = tmp_path / name
+    args = ["bench", "success", "--tasks", "pointmass-bimodal", "--methods", methods]
+    args += ["--steps", "3", "--episodes", "2", "--demos", "4", "--batch-size", "8", "--size", size]
+    args += ["--out", str(out)]
+    run_cli([lerobot_cli("lerobot-onestep"), *args], cwd=tmp_path)
+    return out, json.loads((out / "results.json").read_text())["results"]
+
+
 @pytest.mark.slow
 def test_multimodal_track_end_to_end_on_a_tiny_budget(tmp_path):
     """bench success on the point mass (routes, mode commitment, jerk), then bench figures from it."""
-    out = tmp_path / "pm"
-    args = ["bench", "success", "--tasks", "pointmass-bimodal", "--methods", "onestep_flow,diffusion_ddim2"]
-    args += ["--steps", "3", "--episodes", "2", "--demos", "4", "--batch-size", "8", "--size", "bench"]
-    args += ["--out", str(out)]
-    run_cli([lerobot_cli("lerobot-onestep"), *args], cwd=tmp_path)
-    rows = json.loads((out / "results.json").read_text())["results"]
+    out, rows = tiny_point_mass_bench(tmp_path, "pm", "onestep_flow,diffusion_ddim2", "bench")
     assert [r["method"] for r in rows] == ["onestep_flow", "diffusion_ddim2"]
     for row in rows:
         assert row["n_episodes"] == 2 and set(row["route_counts"]) <= {"left", "right", "blend"}
@@ -330,12 +336,7 @@ def test_multimodal_track_end_to_end_on_a_tiny_budget(tmp_path):
 @pytest.mark.slow
 def test_act_trains_and_evaluates_through_the_benchmark(tmp_path):
     """ACT (onestep_flow's chunking and ACT's own) through lerobot-train and evaluate_policy at 1 NFE."""
-    out = tmp_path / "act"
-    args = ["bench", "success", "--tasks", "pointmass-bimodal", "--methods", "act,act_default"]
-    args += ["--steps", "3", "--episodes", "2", "--demos", "4", "--batch-size", "8", "--size", "curve"]
-    args += ["--out", str(out)]
-    run_cli([lerobot_cli("lerobot-onestep"), *args], cwd=tmp_path)
-    rows = json.loads((out / "results.json").read_text())["results"]
+    out, rows = tiny_point_mass_bench(tmp_path, "act", "act,act_default", "curve")
     assert [r["method"] for r in rows] == ["act", "act_default"]
     for row in rows:
         assert row["policy_type"] == "act" and row["num_inference_steps"] == 1
@@ -349,13 +350,7 @@ def test_act_trains_and_evaluates_through_the_benchmark(tmp_path):
 
 @pytest.mark.slow
 def test_winning_diffusion_trains_and_evaluates_with_both_samplers(tmp_path):
-    out = tmp_path / "win"
-    args = ["bench", "success", "--tasks", "pointmass-bimodal"]
-    args += ["--methods", "diffusion_win16_ddim2,diffusion_win16_ddpm3"]
-    args += ["--steps", "3", "--episodes", "2", "--demos", "4", "--batch-size", "8", "--size", "curve"]
-    args += ["--out", str(out)]
-    run_cli([lerobot_cli("lerobot-onestep"), *args], cwd=tmp_path)
-    rows = json.loads((out / "results.json").read_text())["results"]
+    out, rows = tiny_point_mass_bench(tmp_path, "win", "diffusion_win16_ddim2,diffusion_win16_ddpm3", "curve")
     assert [(r["method"], r["num_inference_steps"]) for r in rows] == [
         ("diffusion_win16_ddim2", 2), ("diffusion_win16_ddpm3", 3)
     ]

@@ -52,6 +52,24 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join([fmt(cells[0]), rule, *(fmt(line) for line in cells[1:])])
 
 
+def _error_bar(row: dict[str, Any]) -> tuple[float, float]:
+    """(below, above) of a row's success rate to its 95% interval, never negative: results written before
+    the Wilson bound at 0/n and n/n was exact can hold a bound a rounding error past the rate."""
+    low, high = row["success_ci95"]
+    return max(0.0, row["success_rate"] - low), max(0.0, high - row["success_rate"])
+
+
+def _save_figure(fig, path: str | Path, dpi: int) -> Path:
+    """Write `fig` to `path` (creating its folder) and close it."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
 def plot_success(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "Meta-World success rate") -> Path:
     """Grouped bars of success rate per task and method, with 95% Wilson intervals as error bars."""
     import matplotlib
@@ -71,24 +89,19 @@ def plot_success(rows: Sequence[dict[str, Any]], path: str | Path, title: str = 
             if not match:
                 continue
             r = max(match, key=lambda row: row.get("step", 0))  # a learning curve's last point
-            low, high = r["success_ci95"]
+            below, above = _error_bar(r)
             xs.append(i + (j - (len(methods) - 1) / 2) * width)
             heights.append(r["success_rate"])
-            errors[0].append(r["success_rate"] - low)
-            errors[1].append(high - r["success_rate"])
-        # clip: a Wilson bound of exactly 0 or 1 can come back a rounding error past the rate
-        ax.bar(xs, heights, width=width * 0.95, yerr=np.clip(np.array(errors), 0, None), capsize=3, label=method)
+            errors[0].append(below)
+            errors[1].append(above)
+        ax.bar(xs, heights, width=width * 0.95, yerr=np.array(errors), capsize=3, label=method)
     ax.set_xticks(range(len(tasks)), tasks)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (95% CI)")
     ax.set_title(title)
     ax.legend(fontsize=8, ncols=min(4, len(methods)), loc="upper left", bbox_to_anchor=(0, -0.12))
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path, dpi=120)
 
 
 def plot_success_latency(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "Success and latency") -> Path:
@@ -104,12 +117,12 @@ def plot_success_latency(rows: Sequence[dict[str, Any]], path: str | Path, title
 
     fig, ax = plt.subplots(figsize=(5.2, 3.8))
     for r in rows:
-        low, high = r["success_ci95"]
+        below, above = _error_bar(r)
         latency = r["median_chunk_latency_ms"]
         nfe = r.get("num_inference_steps")
         label = f"{r['method']}" + ("" if nfe is None or f"@{nfe}" in r["method"] else f" ({nfe} NFE)")
         ax.errorbar(
-            [latency], [r["success_rate"]], yerr=[[r["success_rate"] - low], [high - r["success_rate"]]],
+            [latency], [r["success_rate"]], yerr=[[below], [above]],
             marker="o", markersize=7, capsize=4, linestyle="none", label=label,
         )
         text = f"{nfe} NFE: {r['success_rate']:.2f}, {latency:.1f} ms" if nfe is not None else f"{latency:.1f} ms"
@@ -124,11 +137,7 @@ def plot_success_latency(rows: Sequence[dict[str, Any]], path: str | Path, title
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path, dpi=120)
 
 
 def write_report(
@@ -169,9 +178,10 @@ def plot_learning_curves(rows: Sequence[dict[str, Any]], path: str | Path, title
                 continue
             steps = [r.get("step", 0) for r in points]
             success = [r["success_rate"] for r in points]
-            low = [max(0.0, r["success_rate"] - r["success_ci95"][0]) for r in points]
-            high = [max(0.0, r["success_ci95"][1] - r["success_rate"]) for r in points]
-            axes[0, j].errorbar(steps, success, yerr=[low, high], marker="o", capsize=3, label=method)
+            bars = [_error_bar(r) for r in points]
+            axes[0, j].errorbar(
+                steps, success, yerr=[[b[0] for b in bars], [b[1] for b in bars]], marker="o", capsize=3, label=method
+            )
             if multimodal and all("mode_commitment" in r for r in points):
                 axes[1, j].plot(steps, [r["mode_commitment"] for r in points], marker="o", label=method)
         axes[0, j].set_title(task)
@@ -187,8 +197,4 @@ def plot_learning_curves(rows: Sequence[dict[str, Any]], path: str | Path, title
     axes[0, 0].legend(fontsize=7, loc="lower right")
     fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path, dpi=110)
