@@ -10,6 +10,7 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
+from .. import tabular_cache
 from .progress import TrainingProgress
 
 # The CPU-sized DiTX (4 layers, 4 heads, 256 wide), as `OneStepFlowConfig.cpu_preset`.
@@ -58,10 +59,13 @@ def lerobot_train_command(
     ]
 
 
-def lerobot_resume_command(output_dir: str | Path) -> list[str]:
-    """The lerobot-train command line that continues the run at `output_dir` from its last checkpoint."""
+def lerobot_resume_command(output_dir: str | Path, num_workers: int | None = None) -> list[str]:
+    """The lerobot-train command line that continues the run at `output_dir` from its last checkpoint
+    (with `num_workers` data loader workers instead of the saved run's, when given: the data order does
+    not depend on them)."""
     config = Path(output_dir) / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    return [console_script("lerobot-train"), f"--config_path={config}", "--resume=true"]
+    workers = [] if num_workers is None else [f"--num_workers={num_workers}"]
+    return [console_script("lerobot-train"), f"--config_path={config}", "--resume=true", *workers]
 
 
 def last_checkpoint_step(output_dir: str | Path) -> int | None:
@@ -89,7 +93,7 @@ def train_policy(
     steps: int,
     batch_size: int,
     seed: int = 1000,
-    num_workers: int = 1,
+    num_workers: int | None = None,
     echo: bool = True,
     log_freq: int | None = None,
     save_freq: int | None = None,
@@ -108,12 +112,18 @@ def train_policy(
     With `resume`, a run at `output_dir` continues from its last checkpoint (`lerobot-train
     --resume=true`), and a run that already has the checkpoint of `stop_at` is not trained at all.
 
-    Unless OMP_NUM_THREADS is set, torch gets the cores the data loader workers leave free: on 2 cores,
-    one compute thread and one worker. Loading a batch of 64 LeRobotDataset items takes about as long as
-    a CPU-sized training step, and two compute threads on cores shared with a worker (or anything else)
-    slow each step down several times.
+    `num_workers` defaults to 0 for a dataset without cameras, whose items the tabular cache serves in
+    the training process (`lerobot_onestep.tabular_cache`: 0.14 ms an item instead of LeRobot's 5 ms,
+    so a worker process would only add a copy), and to 1 otherwise. Unless OMP_NUM_THREADS is set, torch
+    gets the cores the data loader workers leave free: on 2 cores with a worker, one compute thread.
+    Loading a batch of 64 LeRobotDataset items through LeRobot takes about as long as a CPU-sized
+    training step, and two compute threads on cores shared with a worker (or anything else) slow each
+    step down several times.
     """
     output_dir = Path(output_dir)
+    if num_workers is None:
+        cached = os.environ.get(tabular_cache.ENV_VAR, "1") == "1" and tabular_cache.is_tabular(dataset_root)
+        num_workers = 0 if cached else 1
     stop_at = steps if stop_at is None else stop_at
     if not 1 <= stop_at <= steps:
         raise ValueError(f"stop_at={stop_at} is invalid: expected a step in [1, steps={steps}].")
@@ -125,7 +135,7 @@ def train_policy(
     if done is not None and done >= stop_at and (checkpoint / "config.json").exists():
         return checkpoint
     if done is not None:
-        command = lerobot_resume_command(output_dir)
+        command = lerobot_resume_command(output_dir, num_workers)
     elif output_dir.exists():
         raise FileExistsError(f"Training output_dir {output_dir} already exists; lerobot-train would refuse it.")
     else:
@@ -141,6 +151,8 @@ def train_policy(
         "TOKENIZERS_PARALLELISM": "false",
         "PYTHONUNBUFFERED": "1",  # stream LeRobot's log lines as they are written
     }
+    # State-only items from in-memory tensors instead of one `datasets` query per key (same items).
+    env.setdefault(tabular_cache.ENV_VAR, "1")
     env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 2) - num_workers)))
     # A resumed run appends to the log, whose first line stays the command that started the run.
     with open(log_path, "a" if done is not None else "w") as log:
