@@ -175,3 +175,18 @@ def test_diagnostics_writes_a_png_and_a_summary(tmp_path):
                 "rcaf_xi_max", "cfm_hinge_active_frac", "cfm_l_neg_mean"):
         assert math.isfinite(summary[key]["first10"]) and math.isfinite(summary[key]["last10"])
     assert result["checks"]["all_finite"]
+
+
+def test_same_run_ignores_the_data_loader_workers_only(tmp_path):
+    from lerobot_onestep.sim.benchmark import _same_run
+    from lerobot_onestep.sim.train import lerobot_train_command
+
+    data, run = tmp_path / "data" / "pointmass-bimodal", tmp_path / "train" / "fm"
+    flags = ["--policy.type=onestep_flow", "--policy.use_consistency=false"]
+    run.mkdir(parents=True)
+    for workers in (0, 1):
+        command = lerobot_train_command(data, run, flags, steps=30, batch_size=8, save_freq=10, num_workers=workers)
+        run.with_name("fm.log").write_text(" ".join(command) + "\nstep:10 ...\n")
+        assert _same_run(run, data, flags, 30, 8, 10)
+        assert not _same_run(run, data, flags, 40, 8, 10)
+        assert not _same_run(run, data, flags[:1], 30, 8, 10)

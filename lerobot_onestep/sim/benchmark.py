@@ -47,12 +47,17 @@ def prepare_demos(
 
 def _same_run(run_dir: Path, data_root: Path, flags: Sequence[str], steps: int, batch_size: int, save_freq: int) -> bool:
     """Whether the lerobot-train run at `run_dir` (finished or not) was started with exactly the command
-    line `train_policy` would use now (the first line of its log)."""
+    line `train_policy` would use now (the first line of its log), the number of data loader workers
+    aside: it does not change what is trained (`train_policy` picks it from the dataset)."""
     log = run_dir.with_name(run_dir.name + ".log")
     if not run_dir.exists() or not log.exists():
         return False
     command = lerobot_train_command(data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq)
-    return log.read_text().splitlines()[0] == " ".join(command)
+
+    def training(line: Sequence[str]) -> list[str]:
+        return [arg for arg in line if not arg.startswith("--num_workers=")]
+
+    return training(log.read_text().splitlines()[0].split(" ")) == training(command)
 
 
 def _fresh_dir(path: Path, keep: bool = False) -> Path | None:
