@@ -11,7 +11,7 @@ from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from .losses import CFM_NEGATIVES, RCAF_ANCHORS, RCAF_FORMS
+from .losses import CFM_NEGATIVES, RCAF_ANCHORS, RCAF_FORMS, RCAF_TAILS
 from .pointcloud import OBS_POINT_CLOUD, POINT_CLOUD_CHANNELS
 
 CONSISTENCY_TARGETS = ("rcaf", "maniflow")
@@ -113,6 +113,10 @@ class OneStepFlowConfig(PreTrainedConfig):
             depart from the paper".
         rcaf_form: "residual", the paper's v_long - clamp(xi); "direct", the unit-gain target
             rho * v_anchor + D_rec / dt with the same fixed point and no v_long call.
+        rcaf_tail: Velocity of the recursive tail's N steps: "span", the teacher's span-conditioned
+            v(x, t, dt/N) (the paper); "instantaneous", its v(x, t, 0). With the model anchor and the
+            direct form the target is then N + 1 Euler steps of the flow part's own velocity: the
+            one-step student distills the flow part's multi-step sampler.
         rcaf_anchor_warmup_steps: Optimizer steps over which a "scheduled" anchor's model share grows
             linearly from 0 to 1; 0 means the model velocity from the first step. Ignored by the others.
         rcaf_query_fraction: Share of the consistency part drawn exactly at (t_s, dt) = (0, 1), the only
@@ -196,6 +200,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     residual_clamp: float = 5.0
     rcaf_anchor: str = "data"
     rcaf_form: str = "residual"
+    rcaf_tail: str = "span"
     rcaf_anchor_warmup_steps: int = 0
     rcaf_query_fraction: float = 0.0
     freq_weight: float = 0.2
@@ -332,6 +337,7 @@ class OneStepFlowConfig(PreTrainedConfig):
         check("residual_clamp", is_real(self.residual_clamp) and self.residual_clamp > 0, "a number > 0")
         check("rcaf_anchor", self.rcaf_anchor in RCAF_ANCHORS, f"one of {RCAF_ANCHORS}")
         check("rcaf_form", self.rcaf_form in RCAF_FORMS, f"one of {RCAF_FORMS}")
+        check("rcaf_tail", self.rcaf_tail in RCAF_TAILS, f"one of {RCAF_TAILS}")
         check(
             "rcaf_anchor_warmup_steps",
             is_int(self.rcaf_anchor_warmup_steps) and self.rcaf_anchor_warmup_steps >= 0,

@@ -161,6 +161,9 @@ RCAF_ANCHORS = ("data", "model", "scheduled")
 """Anchor velocities of `rcaf_target`: the paper's ``v_true``, the teacher's ``teacher(x_s, t_s, 0)``, or a blend."""
 RCAF_FORMS = ("residual", "direct")
 """Forms of `rcaf_target`: the paper's ``v_long - clamp(xi)`` or the unit-gain ``rho v_anchor + D_rec / span``."""
+RCAF_TAILS = ("span", "instantaneous")
+"""Velocities of `rcaf_target`'s recursive tail: the paper's span-conditioned ``teacher(x, t, dt_sub)`` or
+the teacher's instantaneous ``teacher(x, t, 0)``."""
 
 
 class RCAFTarget(NamedTuple):
@@ -193,6 +196,7 @@ def rcaf_target(
     anchor: str = "data",
     form: str = "residual",
     anchor_weight: float = 1.0,
+    tail: str = "span",
 ) -> RCAFTarget:
     """Build the RCAF velocity target of Algorithm 1, with ``xi`` from Eq. 5 (eq:xi_combined).
 
@@ -215,6 +219,12 @@ def rcaf_target(
     * ``form="direct"``: ``v_target = rho v_anchor + D_rec / span``, the same fixed point with unit gain
       and no ``v_long`` call (the residual form's ``(1 - k) v_long`` term has gain ``k - 1`` on the
       teacher's own long-span error).
+    * ``tail="instantaneous"``: each tail step follows ``teacher(x, t, 0)`` instead of the span-conditioned
+      ``teacher(x, t, dt_sub)``. With ``anchor="model"`` and the direct form, ``v_target * span`` is then
+      ``recursive_steps + 1`` Euler steps of the flow part's own velocity field: the one-step student
+      distills the flow part's multi-step sampler, which is grounded in the data from the first step
+      (the flow loss trains ``v(x, t, 0)`` directly), instead of bootstrapping on long spans the teacher
+      has not learnt yet. Its fixed point is that Euler map, not the exact flow map.
 
     Args:
         teacher: EMA teacher velocity field ``v(x, t, dt)``; only called under ``torch.no_grad``.
@@ -229,6 +239,7 @@ def rcaf_target(
         form: one of `RCAF_FORMS` (default "residual", the paper).
         anchor_weight: lambda in [0, 1], the model velocity's share of a "scheduled" anchor; ignored
             by the other anchors.
+        tail: one of `RCAF_TAILS` (default "span", the paper).
 
     Returns:
         RCAFTarget(x_start, v_target, xi, v_anchor), all detached.
@@ -243,6 +254,8 @@ def rcaf_target(
         raise ValueError(f"anchor must be one of {RCAF_ANCHORS}, got {anchor!r}")
     if form not in RCAF_FORMS:
         raise ValueError(f"form must be one of {RCAF_FORMS}, got {form!r}")
+    if tail not in RCAF_TAILS:
+        raise ValueError(f"tail must be one of {RCAF_TAILS}, got {tail!r}")
     if not 0.0 <= anchor_weight <= 1.0:
         raise ValueError(f"anchor_weight must be in [0, 1], got {anchor_weight}")
     _check_action_pair("x0", x0, "x1", x1)
@@ -280,10 +293,11 @@ def rcaf_target(
         # 3. Teacher N-step recursive tail over [t_1, t_end].
         dt_sub = (t_end - t_1) / recursive_steps
         dt_sub_b = _per_sample(dt_sub, x0)
+        tail_span = dt_sub if tail == "span" else torch.zeros_like(dt_sub)
         d_rec = torch.zeros_like(x_start)
         for i in range(1, recursive_steps + 1):
             t_c = t_1 + (i - 1) * dt_sub
-            step = teacher(x_curr, t_c, dt_sub) * dt_sub_b
+            step = teacher(x_curr, t_c, tail_span) * dt_sub_b
             d_rec = d_rec + step
             x_curr = x_curr + step
 

@@ -424,6 +424,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                     anchor=cfg.rcaf_anchor,
                     form=cfg.rcaf_form,
                     anchor_weight=anchor_weight,
+                    tail=cfg.rcaf_tail,
                 )
                 x_s, v_target_c = rcaf.x_start, rcaf.v_target
                 if rcaf.xi is not None:

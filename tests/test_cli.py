@@ -91,6 +91,12 @@ def test_paper_and_flowmap_recipes_name_their_rcaf_target_and_parse_into_configs
     assert (config(flowmap).rcaf_anchor, config(flowmap).rcaf_form, config(flowmap).rcaf_query_fraction) == (
         "model", "direct", 0.25
     )
+    distill = resolve_method("onestep_flow_distill", "curve")
+    assert distill.run not in (paper.run, flowmap.run) and distill.num_inference_steps == 1
+    assert {"--policy.rcaf_tail=instantaneous", "--policy.recursive_steps=9"} <= set(distill.train_flags)
+    assert (config(distill).rcaf_anchor, config(distill).rcaf_form, config(distill).rcaf_tail) == (
+        "model", "direct", "instantaneous"
+    )
 
 
 def test_short_runs_scale_the_dtfc_curriculum_and_raise_the_learning_rate():

@@ -75,6 +75,7 @@ def test_delta_indices():
         ("anchor_ratio", 1.0),
         ("rcaf_anchor", "teacher"),
         ("rcaf_form", "closed_form"),
+        ("rcaf_tail", "long"),
         ("rcaf_anchor_warmup_steps", -1),
         ("rcaf_query_fraction", 1.5),
         ("rcaf_query_fraction", -0.1),

@@ -659,9 +659,39 @@ def test_rcaf_scheduled_anchor_interpolates_data_and_model() -> None:
     torch.testing.assert_close(half.v_anchor, 0.5 * (data.v_anchor + model.v_anchor), rtol=0, atol=1e-12)
 
 
+def test_rcaf_instantaneous_tail_distills_the_teachers_euler_sampler() -> None:
+    # With the model anchor, the direct form and an instantaneous tail, v_target * span is N + 1 Euler
+    # steps (rho * span, then N of (1 - rho) * span / N) of the teacher's dt = 0 velocity field.
+    x0, x1, t_start, span = _variant_case()
+    rho, n_steps = 0.2, 4
+    teacher, calls = _counting(_curved_teacher)
+    out = rcaf_target(
+        teacher, x0, x1, t_start, span, anchor_ratio=rho, recursive_steps=n_steps, residual_clamp=5.0,
+        anchor="model", form="direct", tail="instantaneous",
+    )
+    assert len(calls) == 1 + n_steps and all(bool((dt == 0).all()) for dt in calls)
+    b = lambda v: v[:, None, None]  # noqa: E731
+    x = (1 - b(t_start)) * x0 + b(t_start) * x1
+    x_start, t = x.clone(), t_start.clone()
+    for h in [rho * span] + [(1 - rho) * span / n_steps] * n_steps:
+        x, t = x + _curved_teacher(x, t, torch.zeros_like(span)) * b(h), t + h
+    torch.testing.assert_close(out.v_target * b(span), x - x_start, rtol=0, atol=1e-10)
+    # The span tail (the paper's) conditions the same calls on the sub-step instead.
+    span_tail = rcaf_target(
+        _curved_teacher, x0, x1, t_start, span, anchor_ratio=rho, recursive_steps=n_steps, residual_clamp=5.0,
+        anchor="model", form="direct",
+    )
+    assert not torch.allclose(span_tail.v_target, out.v_target)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "name"),
-    [({"anchor": "teacher"}, "anchor"), ({"form": "closed"}, "form"), ({"anchor_weight": 1.5}, "anchor_weight")],
+    [
+        ({"anchor": "teacher"}, "anchor"),
+        ({"form": "closed"}, "form"),
+        ({"anchor_weight": 1.5}, "anchor_weight"),
+        ({"tail": "long"}, "tail"),
+    ],
 )
 def test_rcaf_target_rejects_unknown_variants(kwargs: dict, name: str) -> None:
     x = _randn(2, 3, 2)

@@ -556,6 +556,12 @@ def test_flowmap_recipe_reaches_the_target_and_logs_its_diagnostics(features, mo
     assert {"rcaf_xi_max", "rcaf_xi_clamped_frac"} <= set(paper) and "rcaf_anchor_gap_rms" not in paper
 
 
+def test_instantaneous_tail_reaches_the_target(features, monkeypatch):
+    call = _captured_rcaf_calls(make_policy(features, rcaf_anchor="model", rcaf_tail="instantaneous"), monkeypatch)
+    assert call["tail"] == "instantaneous"
+    assert _captured_rcaf_calls(make_policy(features), monkeypatch)["tail"] == "span"
+
+
 def test_scheduled_anchor_weight_follows_the_optimizer_step(features, monkeypatch):
     policy = make_policy(features, rcaf_anchor="scheduled", rcaf_anchor_warmup_steps=4)
     assert policy.anchor_weight() == 0.0

@@ -100,5 +100,18 @@ def test_lerobot_trains_tqdm_redraws_give_the_exact_step_between_log_lines():
     assert bar.step == 12
 
 
+def test_a_resumed_run_counts_from_its_checkpoint_step():
+    # A resumed lerobot-train starts its tqdm bar at 0 again, for the steps left.
+    clock, out = Clock(), io.StringIO()
+    bar = TrainingProgress(10000, 200, initial_step=3000, stream=out, interactive=False, clock=clock)
+    bar.feed("Training:   0%|          | 0/7000 [00:00<?, ?step/s]\n")
+    assert bar.step == 3000 and bar.first is None
+    for step in (100, 200):
+        clock.now = step / 10
+        bar.feed(f"Training:   1%|          | {step}/7000 [00:10<11:40, 10.0step/s]\n")
+    assert bar.step == 3200 and bar.rate() == 10.0
+    assert bar.fields()[0] == "3200/10000 steps"
+
+
 def test_format_duration():
     assert [format_duration(s) for s in (5, 65, 3725)] == ["5s", "1m05s", "1h02m"]

@@ -33,6 +33,11 @@ RECIPES: dict[str, dict] = {
     "flowmap_shared_noise_cfm": {
         "rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_query_fraction": 0.25, "cfm_negatives": "shared_noise",
     },
+    # The flow-map recipe with an instantaneous tail: distill the flow part's own 10-step Euler sampler.
+    "distill": {
+        "rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_query_fraction": 0.25, "rcaf_tail": "instantaneous",
+        "recursive_steps": 9,
+    },
     "flow_matching": {"use_rcaf": False, "use_dtfc": False, "use_cfm": False},
 }
 HORIZON, ACTION_DIM, STATE_DIM = 16, 2, 4

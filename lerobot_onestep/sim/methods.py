@@ -40,6 +40,9 @@ FLOWMAP_RCAF_FLAGS = (
     "--policy.rcaf_form=direct",
     "--policy.rcaf_query_fraction=0.25",
 )
+# The distillation recipe: the flow-map recipe with an instantaneous recursive tail of 9 steps, so the
+# one-step target is 10 Euler steps of the flow part's own velocity field (what fm10 samples).
+DISTILL_RCAF_FLAGS = (*FLOWMAP_RCAF_FLAGS, "--policy.rcaf_tail=instantaneous", "--policy.recursive_steps=9")
 # All three switches off: plain conditional flow matching over the whole batch (paper Eq. 3).
 PLAIN_FM_FLAGS = ("--policy.use_rcaf=false", "--policy.use_dtfc=false", "--policy.use_cfm=false")
 ABLATION_SWITCHES = {"+rcaf": "use_rcaf", "+dtfc": "use_dtfc", "+cfm": "use_cfm"}
@@ -108,7 +111,8 @@ SHORT_RUN_LR = 2e-4
 ACT_SHORT_RUN_LR = 1e-4
 METHOD_HELP = (
     "onestep_flow (the config's defaults, 1 NFE), onestep_flow_paper (the paper's RCAF target), "
-    "onestep_flow_flowmap (model anchor, direct form, query coverage), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
+    "onestep_flow_flowmap (model anchor, direct form, query coverage), onestep_flow_distill (the same with an "
+    "instantaneous 9-step tail: distills the flow part's 10-step Euler sampler), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
     "consistency target, 1 NFE), +rcaf / +dtfc / +cfm (plain FM plus one switch, 1 NFE), -rcaf / -dtfc / "
     "-cfm (the full objective less one switch, 1 NFE), diffusion_ddimN "
     "(LeRobot diffusion matched to onestep_flow's size, N DDIM steps: the latency baseline), diffusion_win_ddimN / "
@@ -153,6 +157,8 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         run, flags, nfe = "onestep_flow_paper", (*ONESTEP_FLAGS, *PAPER_RCAF_FLAGS), 1
     elif base == "onestep_flow_flowmap":
         run, flags, nfe = "onestep_flow_flowmap", (*ONESTEP_FLAGS, *FLOWMAP_RCAF_FLAGS), 1
+    elif base == "onestep_flow_distill":
+        run, flags, nfe = "onestep_flow_distill", (*ONESTEP_FLAGS, *DISTILL_RCAF_FLAGS), 1
     elif match := re.fullmatch(r"fm(\d+)", base):
         run, flags, nfe = "fm", (*ONESTEP_FLAGS, *PLAIN_FM_FLAGS), int(match.group(1))
     elif base == "maniflow":

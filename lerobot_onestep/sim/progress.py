@@ -43,6 +43,7 @@ class TrainingProgress:
     Args:
         total_steps: The run's `--steps`.
         log_freq: Its `--log_freq` (None when unknown: the step is then read from the rounded value).
+        initial_step: The step a resumed run starts from (its tqdm bar counts from 0 again).
         stream: Where the bar goes.
         interactive: Redraw one line in place (default: whether `stream` is a terminal).
         clock: Seconds, monotonic (injected by the tests).
@@ -54,6 +55,7 @@ class TrainingProgress:
         total_steps: int,
         log_freq: int | None = None,
         *,
+        initial_step: int = 0,
         stream: TextIO | None = None,
         interactive: bool | None = None,
         clock: Callable[[], float] = time.monotonic,
@@ -66,7 +68,8 @@ class TrainingProgress:
         self.clock = clock
         self.width = width
         self.start = clock()
-        self.step = 0
+        self.initial = initial_step
+        self.step = initial_step
         self.loss: str | None = None
         self.tqdm_seen = False
         self.first: tuple[int, float] | None = None  # (step, time) of the first logged line
@@ -89,7 +92,7 @@ class TrainingProgress:
         with self._lock:
             if bar is not None:
                 self.tqdm_seen = True
-                step = int(bar.group(1))
+                step = self.initial + int(bar.group(1))
             elif self.tqdm_seen:
                 step = self.step  # tqdm already counted this step exactly
             else:
@@ -105,7 +108,7 @@ class TrainingProgress:
             loss = LOSS.search(line) if logged is not None else None
             self.loss = loss.group(1) if loss else self.loss
             now = self.clock()
-            if self.first is None and self.step > 0:
+            if self.first is None and self.step > self.initial:
                 self.first = (self.step, now)
             self.last_time = now
             self._show(final=False)

@@ -175,7 +175,7 @@ def train_policy(
 
             threading.Thread(target=stop_when_saved, daemon=True).start()
         logged_every = next((int(arg.split("=", 1)[1]) for arg in command if arg.startswith("--log_freq=")), None)
-        progress = TrainingProgress(stop_at, logged_every) if echo else None
+        progress = TrainingProgress(stop_at, logged_every, initial_step=done or 0) if echo else None
         for line in process.stdout:
             log.write(line)
             if progress is not None:
