@@ -109,6 +109,7 @@ def test_short_runs_scale_the_dtfc_curriculum_and_raise_the_learning_rate():
 def policy_config(method):
     """The policy config lerobot-train's parser (draccus) builds from a method's --policy.* flags."""
     import draccus
+    import lerobot.policies  # noqa: F401  (registers LeRobot's own policy configs)
     from lerobot.configs.policies import PreTrainedConfig
 
     import lerobot_onestep  # noqa: F401  (registers onestep_flow)
@@ -169,11 +170,15 @@ def test_winning_diffusion_keeps_its_unet_at_every_size_and_names_its_sampler():
 
     ddim, ddpm = resolve_method("diffusion_win_ddim10", "curve"), resolve_method("diffusion_win_ddpm100", "curve")
     assert (ddim.num_inference_steps, ddpm.num_inference_steps) == (10, 100)
-    # The scheduler type is saved with the checkpoint and evaluation only overrides the step count.
-    assert ddim.run != ddpm.run and resolve_method("diffusion_win_ddim5").run == ddim.run
-    for method, scheduler in ((ddim, "DDIM"), (ddpm, "DDPM")):
+    # Training does not depend on the sampler: one run, saved with DDIM; evaluation sets the scheduler.
+    assert ddim.run == ddpm.run == resolve_method("diffusion_win_ddim5").run == "diffusion_win128"
+    assert (dict(ddim.eval_config), dict(ddpm.eval_config)) == (
+        {"noise_scheduler_type": "DDIM"}, {"noise_scheduler_type": "DDPM"}
+    )
+    assert ddim.train_flags == ddpm.train_flags
+    for method in (ddim, ddpm):
         config = policy_config(method)
-        assert config.down_dims == (128, 256, 512) and config.noise_scheduler_type == scheduler
+        assert config.down_dims == (128, 256, 512) and config.noise_scheduler_type == "DDIM"
         assert (config.horizon, config.n_action_steps, config.n_obs_steps) == (16, 8, 2)
         assert config.normalization_mapping["ENV"] == NormalizationMode.MIN_MAX  # as onestep_flow's
         assert not config.push_to_hub
@@ -189,12 +194,14 @@ def test_winning_diffusion_keeps_its_unet_at_every_size_and_names_its_sampler():
     ("diffusion_win16_ddim10", "DDIMScheduler", 10), ("diffusion_win16_ddpm100", "DDPMScheduler", 100)
 ])
 def test_winning_diffusion_samples_with_the_scheduler_and_steps_its_name_says(name, scheduler_class, unet_calls):
-    """What evaluate_policy builds: the checkpoint's config with num_inference_steps set to the method's NFE."""
+    """What evaluate_policy builds: the checkpoint's config with the method's NFE and scheduler set."""
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
     method = resolve_method(name)
     config = with_features(policy_config(method))
     config.num_inference_steps = method.num_inference_steps
+    for field, value in method.eval_config:
+        setattr(config, field, value)
     policy = DiffusionPolicy(config).eval()
     assert type(policy.diffusion.noise_scheduler).__name__ == scheduler_class
     calls = []
@@ -207,12 +214,13 @@ def test_winning_diffusion_samples_with_the_scheduler_and_steps_its_name_says(na
 
 
 def test_diffusion_training_loss_does_not_depend_on_the_sampler():
-    """Why one DDIM and one DDPM run train the same model: both schedulers add noise alike."""
+    """Why one run serves the DDIM and the DDPM rows: both schedulers add noise alike."""
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
     losses = []
-    for name in ("diffusion_win16_ddim10", "diffusion_win16_ddpm100"):
-        config = with_features(policy_config(resolve_method(name)))
+    for scheduler in ("DDIM", "DDPM"):
+        config = with_features(policy_config(resolve_method("diffusion_win16_ddim10")))
+        config.noise_scheduler_type = scheduler
         torch.manual_seed(0)
         policy = DiffusionPolicy(config)
         g = torch.Generator().manual_seed(1)
@@ -232,6 +240,14 @@ def test_evaluation_refuses_act_more_than_its_one_forward_pass(tmp_path):
     with_features(ACTConfig(pretrained_backbone_weights=None)).save_pretrained(tmp_path)
     with pytest.raises(ValueError, match="num_inference_steps=10"):
         evaluate_policy(tmp_path, "reach-v3", 1, num_inference_steps=10)
+
+
+def test_evaluation_refuses_a_config_override_the_checkpoint_does_not_have(tmp_path):
+    from lerobot_onestep.sim.evaluate import evaluate_policy
+
+    with_features(policy_config(resolve_method("diffusion_win16_ddim10"))).save_pretrained(tmp_path)
+    with pytest.raises(ValueError, match="noise_sheduler_type"):
+        evaluate_policy(tmp_path, "reach-v3", 1, config_overrides={"noise_sheduler_type": "DDPM"})
 
 
 @pytest.mark.parametrize("name", ["bogus", "fm", "onestep_flow@x", "fm0", "-bogus"])
@@ -360,11 +376,13 @@ def test_winning_diffusion_trains_and_evaluates_with_both_samplers(tmp_path):
     assert [(r["method"], r["num_inference_steps"]) for r in rows] == [
         ("diffusion_win16_ddim2", 2), ("diffusion_win16_ddpm3", 3)
     ]
-    for run, scheduler in (("diffusion_win16_ddim", "DDIM"), ("diffusion_win16_ddpm", "DDPM")):
-        path = out / f"train/pointmass-bimodal/{run}/checkpoints/last/pretrained_model/config.json"
-        config = json.loads(path.read_text())
-        assert config["noise_scheduler_type"] == scheduler and config["down_dims"] == [16, 32, 64]
-        assert config["normalization_mapping"]["ENV"] == "MIN_MAX"
+    # One training run, sampled with each scheduler.
+    assert sorted(p.name for p in (out / "train/pointmass-bimodal").iterdir() if p.is_dir()) == ["diffusion_win16"]
+    assert [r["config_overrides"] for r in rows] == [{"noise_scheduler_type": "DDIM"}, {"noise_scheduler_type": "DDPM"}]
+    path = out / "train/pointmass-bimodal/diffusion_win16/checkpoints/last/pretrained_model/config.json"
+    config = json.loads(path.read_text())
+    assert config["noise_scheduler_type"] == "DDIM" and config["down_dims"] == [16, 32, 64]
+    assert config["normalization_mapping"]["ENV"] == "MIN_MAX"
 
 
 def test_resumed_benchmark_reuses_finished_runs_and_evaluations(monkeypatch, tmp_path):

@@ -305,6 +305,7 @@ def run_success_benchmark(
                         num_inference_steps=method.num_inference_steps,
                         episode_length=episode_length,
                         batch_size=eval_batch_size,
+                        config_overrides=dict(method.eval_config),
                     )
                     rows.append({"method": method.name, "step": step, "train_flags": list(spec["flags"]), **result})
                     write_report(rows, out, meta, title=f"Success rates ({steps} steps, {demos} demos)")

@@ -238,6 +238,7 @@ def evaluate_policy(
     obs_type: str | None = None,
     *,
     num_inference_steps: int | None = None,
+    config_overrides: dict[str, Any] | None = None,
     episode_length: int | None = None,
     exclude_seeds: Iterable[int] = (),
     device: str | None = None,
@@ -261,6 +262,9 @@ def evaluate_policy(
             (cameras: pixels_state, `observation.point_cloud`: pointcloud_state).
         num_inference_steps: Override of the policy config's `num_inference_steps` (NFE), e.g. 1 or 10; a
             policy of ONE_PASS_POLICY_TYPES accepts 1 only.
+        config_overrides: Policy config fields to set before the policy is built, e.g.
+            `{"noise_scheduler_type": "DDPM"}` to sample a diffusion checkpoint with another scheduler;
+            each must be a field of the checkpoint's config.
         episode_length: Steps before an episode counts as a failure; default the env's horizon.
         exclude_seeds: More seeds to refuse.
         device: Torch device; default the checkpoint's, or "cpu" when CUDA is unavailable.
@@ -291,6 +295,12 @@ def evaluate_policy(
                 "num_inference_steps setting."
             )
         policy_cfg.num_inference_steps = num_inference_steps
+    for field, value in (config_overrides or {}).items():
+        if not hasattr(policy_cfg, field):
+            raise ValueError(
+                f"config_overrides names {field!r}, which the {policy_cfg.type!r} config of {checkpoint_dir} does not have."
+            )
+        setattr(policy_cfg, field, value)
 
     cameras = [key.split(".")[-1] for key in policy_cfg.image_features]
     point_cloud = policy_cfg.input_features.get(POINT_CLOUD_KEY)
@@ -336,6 +346,7 @@ def evaluate_policy(
         "checkpoint": str(checkpoint_dir),
         "policy_type": policy_cfg.type,
         "num_inference_steps": 1 if one_pass else getattr(policy_cfg, "num_inference_steps", None),
+        **({"config_overrides": dict(config_overrides)} if config_overrides else {}),
         **result,
         "task": task,
     }

@@ -71,8 +71,9 @@ DIFFUSION_WIN_BASE_FLAGS = (
     "--policy.normalization_mapping={VISUAL: MEAN_STD, STATE: MIN_MAX, ENV: MIN_MAX, ACTION: MIN_MAX}",
     "--policy.push_to_hub=false",
 )
-# The sampler of each scheduler type and the number of steps it is trained with in its config (the NFE of a
-# method only changes evaluation, so that ddim10 and ddim5 share one run).
+# The sampler of each scheduler type and its default number of steps. Both schedulers add noise alike, so
+# training does not depend on the sampler: one run (saved with DDIM) serves every diffusion_win sampler,
+# and evaluation sets the scheduler type and the NFE (ddim10, ddim5 and ddpm100 share one run).
 DIFFUSION_SCHEDULERS = {"ddim": ("DDIM", 10), "ddpm": ("DDPM", 100)}
 # LeRobot's ACT (`--policy.type=act`): a CVAE-trained transformer that decodes a chunk in one forward pass
 # (the latent is zero at inference). With onestep_flow's chunking (16 predicted, 8 executed) for "act";
@@ -133,6 +134,8 @@ class Method:
     run: str
     train_flags: tuple[str, ...]
     num_inference_steps: int
+    # Policy config fields set at evaluation only, e.g. (("noise_scheduler_type", "DDPM"),).
+    eval_config: tuple[tuple[str, object], ...] = ()
 
     @property
     def policy_type(self) -> str | None:
@@ -149,6 +152,7 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         raise ValueError(f"Unknown model size {size!r}; expected one of {sorted(SIZES)}.")
     base, at, nfe_text = name.strip().partition("@")
     unsized: tuple[str, ...] = ()  # flags that stay the same at every size
+    eval_config: tuple[tuple[str, object], ...] = ()
     if at and not nfe_text.isdigit():
         raise ValueError(f"Method {name!r}: the part after '@' must be a number of inference steps.")
     if base == "onestep_flow":
@@ -187,13 +191,15 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
                 f"Method {name!r}: the U-Net base width must be a positive multiple of 8 (its GroupNorm's "
                 f"8 groups); got {width}."
             )
-        scheduler, train_steps = DIFFUSION_SCHEDULERS[match.group(2)]
-        run = f"diffusion_win{width}_{match.group(2)}"
+        scheduler, _ = DIFFUSION_SCHEDULERS[match.group(2)]
+        run = f"diffusion_win{width}"
+        saved_scheduler, saved_steps = DIFFUSION_SCHEDULERS["ddim"]
         flags = (
             *DIFFUSION_WIN_BASE_FLAGS,
-            f"--policy.noise_scheduler_type={scheduler}",
-            f"--policy.num_inference_steps={train_steps}",
+            f"--policy.noise_scheduler_type={saved_scheduler}",
+            f"--policy.num_inference_steps={saved_steps}",
         )
+        eval_config = (("noise_scheduler_type", scheduler),)
         unsized = (f"--policy.down_dims=[{width},{2 * width},{4 * width}]",)
         nfe = int(match.group(3))
     elif base in ("act", "act_default"):
@@ -208,7 +214,9 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         raise ValueError(f"Method {name!r}: the number of inference steps must be >= 1; got {nfe}.")
     if base in ("act", "act_default") and nfe != 1:
         raise ValueError(f"Method {name!r}: ACT decodes a chunk in one forward pass; expected 1 NFE, got {nfe}.")
-    return Method(name=name.strip(), run=run, train_flags=tuple(flags), num_inference_steps=nfe)
+    return Method(
+        name=name.strip(), run=run, train_flags=tuple(flags), num_inference_steps=nfe, eval_config=eval_config
+    )
 
 
 def _sized(flags: tuple[str, ...], size: str) -> tuple[str, ...]:
