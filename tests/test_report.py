@@ -53,3 +53,26 @@ def test_benchmark_picture_stays_success_bars(tmp_path, saved_figures):
     write_report([row(1, 0.5, 3.0)], tmp_path, {}, title="bench")
     (fig,) = saved_figures
     assert fig.axes[0].get_xscale() == "linear" and len(fig.axes[0].patches) == 1
+
+
+def test_learning_curve_tables_and_figure_from_several_results_files(tmp_path, capsys):
+    from lerobot_onestep.sim.report import learning_curve_table, main
+
+    def curve_row(method, step, success, commitment):
+        return {**row(1, success, 3.0), "task": "pointmass-bimodal", "method": method, "step": step,
+                "mode_commitment": commitment}
+
+    first = [curve_row("fm10", 1000, 0.8, 0.9), curve_row("fm10", 3000, 1.0, 1.0)]
+    second = [curve_row("onestep_flow_distill", 1000, 0.3, 0.7)]
+    table = learning_curve_table(first + second, "pointmass-bimodal")
+    assert table.splitlines()[0] == "| method | NFE | 1,000 steps | 3,000 steps |"
+    assert "| fm10 | 1 | 0.80 [0.70, 0.85] / 0.90 | 1.00 [0.90, 1.00] / 1.00 |" in table
+    assert "| onestep_flow_distill | 1 | 0.30 [0.20, 0.35] / 0.70 | - |" in table
+    paths = []
+    for i, rows in enumerate((first, second)):
+        paths.append(tmp_path / f"r{i}.json")
+        paths[-1].write_text(json.dumps({"results": rows}))
+    main([str(p) for p in paths] + ["--figure", str(tmp_path / "curves.png")])
+    out = capsys.readouterr().out
+    assert table in out and "(50 episodes)" in out
+    assert (tmp_path / "curves.png").stat().st_size > 0

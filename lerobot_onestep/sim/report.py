@@ -198,3 +198,53 @@ def plot_learning_curves(rows: Sequence[dict[str, Any]], path: str | Path, title
     fig.suptitle(title)
     fig.tight_layout()
     return _save_figure(fig, path, dpi=110)
+
+
+def learning_curve_table(rows: Sequence[dict[str, Any]], task: str) -> str:
+    """One task's learning curves as a compact markdown table: a row per method (in the order of first
+    appearance), a column per training step, cells "success [95% CI]" (and "/ mode commitment" on a
+    multimodal task); "-" where a method was not evaluated at a step."""
+    rows = [r for r in rows if r["task"] == task]
+    steps = sorted({r.get("step", 0) for r in rows})
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    multimodal = any("mode_commitment" in r for r in rows)
+    lines = [
+        "| method | NFE | " + " | ".join(f"{s:,} steps" for s in steps) + " |",
+        "| --- | --- | " + " | ".join("---" for _ in steps) + " |",
+    ]
+    for method in methods:
+        by_step = {r.get("step", 0): r for r in rows if r["method"] == method}
+        cells = []
+        for step in steps:
+            r = by_step.get(step)
+            if r is None:
+                cells.append("-")
+                continue
+            low, high = r["success_ci95"]
+            commitment = f" / {r['mode_commitment']:.2f}" if multimodal and "mode_commitment" in r else ""
+            cells.append(f"{r['success_rate']:.2f} [{low:.2f}, {high:.2f}]{commitment}")
+        nfe = next(iter(by_step.values())).get("num_inference_steps")
+        lines.append(f"| {method} | {'-' if nfe is None else nfe} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """`python -m lerobot_onestep.sim.report RESULTS.json [...] [--figure PNG]`: the learning-curve tables
+    of `bench success --eval-at` results (one table per task, rows of all files together) and their figure."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("results", nargs="+", help="results.json files written by `bench success`")
+    parser.add_argument("--figure", help="draw the learning curves of all rows here")
+    parser.add_argument("--title", default="Learning curves")
+    args = parser.parse_args(argv)
+    rows = [r for path in args.results for r in json.loads(Path(path).read_text())["results"]]
+    for task in dict.fromkeys(r["task"] for r in rows):
+        n = {r["n_episodes"] for r in rows if r["task"] == task}
+        print(f"**{task}** ({'/'.join(map(str, sorted(n)))} episodes)\n\n{learning_curve_table(rows, task)}\n")
+    if args.figure:
+        print(f"Wrote {plot_learning_curves(rows, args.figure, title=args.title)}")
+
+
+if __name__ == "__main__":
+    main()
