@@ -97,6 +97,11 @@ def test_paper_and_flowmap_recipes_name_their_rcaf_target_and_parse_into_configs
     assert (config(distill).rcaf_anchor, config(distill).rcaf_form, config(distill).rcaf_tail) == (
         "model", "direct", "instantaneous"
     )
+    all_at_query = resolve_method("onestep_flow_distill_q100", "curve")
+    assert all_at_query.run == "onestep_flow_distill_q100"
+    assert config(all_at_query).rcaf_query_fraction == 1.0 and config(distill).rcaf_query_fraction == 0.25
+    with pytest.raises(ValueError, match="percentage"):
+        resolve_method("onestep_flow_distill_q150")
 
 
 def test_short_runs_scale_the_dtfc_curriculum_and_raise_the_learning_rate():

@@ -113,7 +113,8 @@ ACT_SHORT_RUN_LR = 1e-4
 METHOD_HELP = (
     "onestep_flow (the config's defaults, 1 NFE), onestep_flow_paper (the paper's RCAF target), "
     "onestep_flow_flowmap (model anchor, direct form, query coverage), onestep_flow_distill (the same with an "
-    "instantaneous 9-step tail: distills the flow part's 10-step Euler sampler), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
+    "instantaneous 9-step tail: distills the flow part's 10-step Euler sampler; onestep_flow_distill_qNN puts "
+    "NN% of the consistency part at the query point instead of 25%), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
     "consistency target, 1 NFE), +rcaf / +dtfc / +cfm (plain FM plus one switch, 1 NFE), -rcaf / -dtfc / "
     "-cfm (the full objective less one switch, 1 NFE), diffusion_ddimN "
     "(LeRobot diffusion matched to onestep_flow's size, N DDIM steps: the latency baseline), diffusion_win_ddimN / "
@@ -161,8 +162,14 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         run, flags, nfe = "onestep_flow_paper", (*ONESTEP_FLAGS, *PAPER_RCAF_FLAGS), 1
     elif base == "onestep_flow_flowmap":
         run, flags, nfe = "onestep_flow_flowmap", (*ONESTEP_FLAGS, *FLOWMAP_RCAF_FLAGS), 1
-    elif base == "onestep_flow_distill":
-        run, flags, nfe = "onestep_flow_distill", (*ONESTEP_FLAGS, *DISTILL_RCAF_FLAGS), 1
+    elif match := re.fullmatch(r"onestep_flow_distill(?:_q(\d+))?", base):
+        run, flags, nfe = base, (*ONESTEP_FLAGS, *DISTILL_RCAF_FLAGS), 1
+        if match.group(1) is not None:
+            share = int(match.group(1))
+            if not 0 <= share <= 100:
+                raise ValueError(f"Method {name!r}: the query share _qNN is a percentage in [0, 100]; got {share}.")
+            flags = (*(f for f in flags if not f.startswith("--policy.rcaf_query_fraction=")),
+                     f"--policy.rcaf_query_fraction={share / 100}")
     elif match := re.fullmatch(r"fm(\d+)", base):
         run, flags, nfe = "fm", (*ONESTEP_FLAGS, *PLAIN_FM_FLAGS), int(match.group(1))
     elif base == "maniflow":
