@@ -59,6 +59,10 @@ def test_model_anchor_direct_form_lands_on_the_flow_map_and_the_paper_does_not()
     assert rms_to_exact(anchor_ratio=0.2, anchor="model", form="residual") < 0.02
     # The paper's data anchor averages the tail's endpoints over x1: a blend, far from the flow map.
     assert rms_to_exact(anchor_ratio=0.2) > 0.1
+    # With an instantaneous tail the target is 10 Euler steps of the marginal velocity: near the flow map
+    # (its Euler error), far nearer than the paper's blend.
+    euler = rms_to_exact(anchor_ratio=0.2, anchor="model", form="direct", tail="instantaneous", recursive_steps=9)
+    assert 0.0 < euler < 0.06
 
 
 def test_analysis_reports_the_blend_of_the_paper_and_maniflow() -> None:
@@ -66,6 +70,7 @@ def test_analysis_reports_the_blend_of_the_paper_and_maniflow() -> None:
     rows = {r["target"]: r for r in result["rows"]}
     assert rows["exact flow map"]["mode_commitment"] == 1.0
     assert rows["model anchor, direct form (rho=0.2)"]["mode_commitment"] == 1.0
+    assert rows["instantaneous tail, N=9 (rho=0.2)"]["mode_commitment"] == 1.0
     assert rows["ManiFlow"]["mode_commitment"] == 0.0
     paper = rows["the paper's fixed point (data anchor, rho=0.2)"]["mode_commitment"]
     assert paper < 0.95

@@ -120,6 +120,11 @@ TARGETS: tuple[tuple[str, str, dict], ...] = (
     ("ManiFlow", "maniflow", {}),
     ("model anchor, residual form (rho=0.2)", "rcaf", {"anchor_ratio": 0.2, "anchor": "model"}),
     ("model anchor, direct form (rho=0.2)", "rcaf", {"anchor_ratio": 0.2, "anchor": "model", "form": "direct"}),
+    (
+        "instantaneous tail, N=9 (rho=0.2)",
+        "rcaf",
+        {"anchor_ratio": 0.2, "anchor": "model", "form": "direct", "tail": "instantaneous", "recursive_steps": 9},
+    ),
 )
 
 
