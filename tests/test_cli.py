@@ -409,7 +409,9 @@ def test_resumed_benchmark_reuses_finished_runs_and_evaluations(monkeypatch, tmp
         calls["train"].append((run_dir.name, stop_at, resume))
         return checkpoint
 
-    def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, episode_length, batch_size):
+    def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, episode_length, batch_size,
+                  config_overrides):
+        assert config_overrides == {}  # only diffusion_win methods set a policy field at evaluation
         calls["eval"].append((task, num_inference_steps, batch_size))
         return {"task": task, "num_inference_steps": num_inference_steps, "n_episodes": episodes, "successes": 1,
                 "success_rate": 1 / episodes, "success_ci95": [0.0, 0.5], "mean_episode_length": 9.0,
@@ -455,7 +457,8 @@ def test_learning_curve_trains_one_run_and_evaluates_each_checkpoint(monkeypatch
         calls["train"].append((run_dir.name, stop_at, resume))
         return checkpoint
 
-    def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, episode_length, batch_size):
+    def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, episode_length, batch_size,
+                  config_overrides):
         step = int(checkpoint.parent.name)
         calls["eval"].append((step, num_inference_steps))
         return {"task": task, "num_inference_steps": num_inference_steps, "n_episodes": episodes,
