@@ -76,3 +76,23 @@ def test_learning_curve_tables_and_figure_from_several_results_files(tmp_path, c
     out = capsys.readouterr().out
     assert table in out and "(50 episodes)" in out
     assert (tmp_path / "curves.png").stat().st_size > 0
+
+
+def test_learning_curves_keep_one_colour_per_method_across_tasks(tmp_path, saved_figures):
+    from matplotlib.colors import to_hex
+
+    from lerobot_onestep.sim.report import plot_learning_curves
+
+    def curve_row(task, method, step):
+        return {**row(1, 0.5, 3.0), "task": task, "method": method, "step": step}
+
+    rows = [curve_row("a", m, s) for m in ("fm10", "distill") for s in (1, 2)]
+    rows += [curve_row("b", "distill", s) for s in (1, 2)]  # the second task has only the second method
+    plot_learning_curves(rows, tmp_path / "c.png")
+    (fig,) = saved_figures
+    colour = {}
+    for ax in fig.axes:
+        for bars in ax.containers:  # one errorbar per method and task
+            colour.setdefault(bars.get_label(), set()).add(to_hex(bars.lines[0].get_color()))
+    assert all(len(c) == 1 for c in colour.values()) and colour["fm10"] != colour["distill"]
+    assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == ["fm10", "distill"]

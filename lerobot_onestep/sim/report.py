@@ -179,11 +179,14 @@ def plot_learning_curves(rows: Sequence[dict[str, Any]], path: str | Path, title
             steps = [r.get("step", 0) for r in points]
             success = [r["success_rate"] for r in points]
             bars = [_error_bar(r) for r in points]
+            # One colour per method across panels: the legend is drawn once, in the first panel.
+            color = f"C{methods.index(method) % 10}"
             axes[0, j].errorbar(
-                steps, success, yerr=[[b[0] for b in bars], [b[1] for b in bars]], marker="o", capsize=3, label=method
+                steps, success, yerr=[[b[0] for b in bars], [b[1] for b in bars]], marker="o", capsize=3,
+                label=method, color=color,
             )
             if multimodal and all("mode_commitment" in r for r in points):
-                axes[1, j].plot(steps, [r["mode_commitment"] for r in points], marker="o", label=method)
+                axes[1, j].plot(steps, [r["mode_commitment"] for r in points], marker="o", label=method, color=color)
         axes[0, j].set_title(task)
         axes[0, j].set_ylabel("success rate (95% CI)")
         for i in range(n_rows):
@@ -194,7 +197,9 @@ def plot_learning_curves(rows: Sequence[dict[str, Any]], path: str | Path, title
             axes[1, j].set_ylabel("mode commitment")
             if not any("mode_commitment" in r for r in rows if r["task"] == task):
                 axes[1, j].axis("off")  # a unimodal task has no routes to commit to
-    axes[0, 0].legend(fontsize=7, loc="lower right")
+    handles = {h.get_label(): h for ax in axes[0] for h in ax.get_legend_handles_labels()[0]}
+    axes[0, 0].legend([handles[m] for m in methods if m in handles], [m for m in methods if m in handles],
+                      fontsize=7, loc="lower right")
     fig.suptitle(title)
     fig.tight_layout()
     return _save_figure(fig, path, dpi=110)
