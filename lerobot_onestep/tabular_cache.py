@@ -79,6 +79,8 @@ def cached_get_item(reader, idx: int) -> dict:
         abs_idx = int(item["index"])
         ep_start, ep_end = cache.episode_bounds(int(item["episode_index"]))
         to_relative = reader._absolute_to_relative_idx
+        # LeRobot's `_get_query_indices`, with the episode bounds cached: its metadata row read per item
+        # costs about 0.1 ms, as much as the rest of this item (the tests pin the two equal).
         for key, deltas in reader.delta_indices.items():
             absolute = [min(ep_end - 1, max(ep_start, abs_idx + delta)) for delta in deltas]
             relative = absolute if to_relative is None else [to_relative[i] for i in absolute]

@@ -182,7 +182,8 @@ def test_same_run_ignores_the_data_loader_workers_only(tmp_path):
     from lerobot_onestep.sim.train import lerobot_train_command
 
     data, run = tmp_path / "data" / "pointmass-bimodal", tmp_path / "train" / "fm"
-    flags = ["--policy.type=onestep_flow", "--policy.use_consistency=false"]
+    # A flag with spaces in it, as the diffusion and ACT methods' normalization_mapping.
+    flags = ["--policy.type=onestep_flow", "--policy.normalization_mapping={STATE: MIN_MAX, ACTION: MIN_MAX}"]
     run.mkdir(parents=True)
     for workers in (0, 1):
         command = lerobot_train_command(data, run, flags, steps=30, batch_size=8, save_freq=10, num_workers=workers)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 import time
 from collections.abc import Sequence
@@ -54,10 +55,12 @@ def _same_run(run_dir: Path, data_root: Path, flags: Sequence[str], steps: int, 
         return False
     command = lerobot_train_command(data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq)
 
-    def training(line: Sequence[str]) -> list[str]:
-        return [arg for arg in line if not arg.startswith("--num_workers=")]
+    # The log holds the command joined by spaces, and some flags contain spaces themselves (a
+    # normalization_mapping), so the workers flag is removed from the joined line, not from a token list.
+    def training(line: str) -> str:
+        return re.sub(r" --num_workers=\S+", "", line)
 
-    return training(log.read_text().splitlines()[0].split(" ")) == training(command)
+    return training(log.read_text().splitlines()[0]) == training(" ".join(command))
 
 
 def _fresh_dir(path: Path, keep: bool = False) -> Path | None:
