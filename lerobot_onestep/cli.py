@@ -109,6 +109,14 @@ def _add_bench_parser(subparsers) -> None:
         "1000,3000,10000 (one run of --steps steps, paused at each; default: --steps only)",
     )
     s.add_argument(
+        "--final-only",
+        default="",
+        metavar="METHODS",
+        help="comma-separated methods (of --methods) evaluated at the last --eval-at step only, e.g. a costly "
+        "sampler sharing a run with a cheap one: --methods diffusion_win_ddim10,diffusion_win_ddpm100 "
+        "--final-only diffusion_win_ddpm100",
+    )
+    s.add_argument(
         "--eval-batch-size",
         type=int,
         default=1,
@@ -216,6 +224,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 parser.error(f"--eval-at must be comma-separated integers; got {args.eval_at!r}")
             if not eval_at or min(eval_at) < 1 or max(eval_at) > args.steps:
                 parser.error(f"--eval-at steps must lie in [1, --steps={args.steps}]; got {args.eval_at!r}")
+        final_only = [m.strip() for m in args.final_only.split(",") if m.strip()]
+        if not_listed := [m for m in final_only if m not in methods]:
+            parser.error(f"--final-only names {not_listed}, which --methods does not list ({','.join(methods)}).")
         run_success_benchmark(
             args.tasks,
             methods,
@@ -233,6 +244,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             resume=args.resume,
             eval_batch_size=_positive(parser, "--eval-batch-size", args.eval_batch_size),
             eval_at=eval_at,
+            final_only=final_only,
         )
         return 0
 

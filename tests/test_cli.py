@@ -267,6 +267,12 @@ def test_bench_success_rejects_unknown_methods_before_doing_work(capsys):
     assert "bogus" in capsys.readouterr().err
 
 
+def test_bench_success_rejects_a_final_only_method_it_does_not_run(capsys):
+    with pytest.raises(SystemExit):
+        main(["bench", "success", "--methods", "fm1", "--final-only", "fm10", "--out", "unused"])
+    assert "--final-only names ['fm10']" in capsys.readouterr().err
+
+
 def test_demo_arguments():
     args = build_parser().parse_args(["demo", "--fast", "--steps", "7", "--policy-arg=--policy.n_layers=2"])
     assert args.fast and args.steps == 7 and args.episodes_train is None
@@ -491,3 +497,15 @@ def test_learning_curve_trains_one_run_and_evaluates_each_checkpoint(monkeypatch
 
     with pytest.raises(ValueError, match="eval_at"):
         benchmark.run_success_benchmark(["push-v3"], ["fm1"], tmp_path, **{**kwargs, "eval_at": [10, 40]})
+
+    # A costly sampler sharing a run with a cheap one is evaluated at the last point only.
+    calls = {"train": [], "eval": []}
+    rows = benchmark.run_success_benchmark(
+        ["push-v3"], ["fm10", "fm1"], tmp_path / "final_only", final_only=["fm10"], **kwargs
+    )
+    assert calls["train"] == [("fm", 10, False), ("fm", 30, True)]
+    assert calls["eval"] == [(10, 1), (30, 10), (30, 1)]
+    assert [(r["method"], r["step"]) for r in rows] == [("fm1", 10), ("fm10", 30), ("fm1", 30)]
+    assert json.loads((tmp_path / "final_only" / "results.json").read_text())["final_only"] == ["fm10"]
+    with pytest.raises(ValueError, match="final_only names \\['maniflow'\\]"):
+        benchmark.run_success_benchmark(["push-v3"], ["fm1"], tmp_path, final_only=["maniflow"], **kwargs)

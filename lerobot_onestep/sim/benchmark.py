@@ -206,6 +206,7 @@ def run_success_benchmark(
     resume: bool = False,
     eval_batch_size: int = 1,
     eval_at: Sequence[int] | None = None,
+    final_only: Sequence[str] = (),
 ) -> list[dict[str, Any]]:
     """Train every method on the same demonstrations and steps, evaluate each on the same seeds.
 
@@ -222,7 +223,9 @@ def run_success_benchmark(
     of a `steps`-step run), saving a checkpoint every gcd(`eval_at`) steps, and every method is
     evaluated at each step of `eval_at` (each at most `steps`); lerobot-train is paused while a
     checkpoint is evaluated and then resumed, and every run reaches a step before any goes on to the
-    next. Every row records its `step`. Default: `steps` only.
+    next. Every row records its `step`. Default: `steps` only. The methods named in `final_only` (a
+    costly sampler such as diffusion_win_ddpm100 beside its run's cheap one) are evaluated at the last
+    step of `eval_at` only.
 
     With `resume`, the evaluations already in `out`/results.json are kept and not rerun, and a run whose
     lerobot-train was started with the same command line continues from its last checkpoint (or is
@@ -237,6 +240,9 @@ def run_success_benchmark(
     if eval_steps[0] < 1 or eval_steps[-1] > steps:
         raise ValueError(f"eval_at={list(eval_at or [])} is invalid: expected steps in [1, steps={steps}].")
     save_freq = math.gcd(*eval_steps)
+    unknown = sorted(set(final_only) - {m.name for m in resolved})
+    if unknown:
+        raise ValueError(f"final_only names {unknown}, which are not among the methods {[m.name for m in resolved]}.")
     rows: list[dict[str, Any]] = []
     if resume and (out / "results.json").exists():
         rows = json.loads((out / "results.json").read_text())["results"]
@@ -246,6 +252,7 @@ def run_success_benchmark(
         "methods": [m.name for m in resolved],
         "steps": steps,
         "eval_at": eval_steps,
+        "final_only": list(final_only),
         "size": size,
         "obs_type": obs_type,
         "image_size": image_size if obs_type != "state" else None,
@@ -284,7 +291,10 @@ def run_success_benchmark(
             for run, spec in runs.items():
                 # Rows written before learning curves existed were evaluated at the run's last step.
                 done = {(r["task"], r["method"], r.get("step", steps)) for r in rows}
-                pending = [m for m in spec["methods"] if (task, m.name, step) not in done]
+                pending = [
+                    m for m in spec["methods"]
+                    if (task, m.name, step) not in done and (m.name not in final_only or step == eval_steps[-1])
+                ]
                 if not pending:
                     continue
                 names = ", ".join(m.name for m in pending)
