@@ -26,6 +26,7 @@ from lerobot_onestep.sim.pointmass_env import (
     jerk,
     mode_commitment,
     route_label,
+    route_share_distance,
 )
 
 N_EXPERT_SEEDS = 100
@@ -208,6 +209,25 @@ def test_mode_commitment_is_the_fraction_on_one_of_the_routes():
     assert mode_commitment(["left", "over", "blend", "over"], ("left", "right", "over")) == 0.75
     with pytest.raises(ValueError):
         mode_commitment([])
+
+
+def test_route_share_distance_separates_sampling_the_demos_routes_from_choosing_one():
+    demos = {"left": 43, "right": 57}
+    # Always the right route (a chooser): the demonstrations' left share is missing.
+    assert route_share_distance({"right": 100}, demos) == pytest.approx(0.43)
+    # The demonstrations' mix, blends left out (commitment counts them).
+    assert route_share_distance({"left": 43, "right": 57, "blend": 20}, demos) == pytest.approx(0.0)
+    assert route_share_distance({"left": 25, "right": 38, "blend": 37}, demos) == pytest.approx(0.5 * (
+        abs(25 / 63 - 0.43) + abs(38 / 63 - 0.57)))
+    # The wall task's three routes; a route the demos never took counts fully.
+    wall = ("left", "right", "over")
+    assert route_share_distance({"over": 50}, {"left": 16, "right": 18, "over": 26}, wall) == pytest.approx(34 / 60)
+    assert route_share_distance({"left": 1, "right": 1}, {"left": 2}, wall) == pytest.approx(0.5)
+    assert route_share_distance({"blend": 5}, demos) is None  # nothing committed
+    with pytest.raises(ValueError, match="reference counts"):
+        route_share_distance({"left": 1}, {"blend": 3})
+    with pytest.raises(ValueError, match=">= 0"):
+        route_share_distance({"left": -1}, demos)
 
 
 def test_jerk_of_a_cubic_and_a_straight_line():

@@ -96,3 +96,28 @@ def test_learning_curves_keep_one_colour_per_method_across_tasks(tmp_path, saved
             colour.setdefault(bars.get_label(), set()).add(to_hex(bars.lines[0].get_color()))
     assert all(len(c) == 1 for c in colour.values()) and colour["fm10"] != colour["distill"]
     assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == ["fm10", "distill"]
+
+
+def test_route_table_and_column_show_the_distance_to_the_demonstrations_routes(tmp_path, capsys):
+    from lerobot_onestep.sim.report import main, markdown_table, route_share_table
+
+    def routed(method, counts, distance):
+        return {**row(1, 0.5, 3.0), "task": "pointmass-bimodal", "method": method, "step": 1000,
+                "mode_commitment": 1 - counts.get("blend", 0) / 100, "route_counts": counts, "mean_jerk": 9.0,
+                "demo_route_counts": {"left": 43, "right": 57}, "route_share_distance": distance}
+
+    rows = [routed("act", {"right": 100}, 0.43), routed("fm10", {"blend": 2, "left": 44, "right": 54}, 0.02)]
+    rows.append({**rows[1], "method": "old"})
+    del rows[2]["route_share_distance"]  # written before the demos' routes were recorded
+    table = route_share_table(rows, "pointmass-bimodal").splitlines()
+    assert table[0] == "| method | step | left / right / blend | mode commitment | route-share distance |"
+    assert table[2] == "| demonstrations | - | 43 / 57 / 0 | 1.00 | 0.00 |"
+    assert table[3] == "| act | 1000 | 0 / 100 / 0 | 1.00 | 0.43 |"
+    assert table[4] == "| fm10 | 1000 | 44 / 54 / 2 | 0.98 | 0.02 |"
+    assert table[5].endswith("| 0.98 | - |")
+    assert route_share_table(rows, "push-v3") == ""
+    header, _, first, *_ = markdown_table(rows).splitlines()
+    assert header.rstrip(" |").endswith("route-share distance") and first.rstrip(" |").endswith("0.43")
+    (tmp_path / "r.json").write_text(json.dumps({"results": rows}))
+    main([str(tmp_path / "r.json")])
+    assert "Routes of **pointmass-bimodal**" in capsys.readouterr().out

@@ -340,6 +340,11 @@ def test_multimodal_evaluation_counts_routes_and_mode_commitment():
     assert all(len(e["states"]) == e["length"] for e in per_episode)
     assert all(abs(e["states"][-1][1]) > 0.5 for e in per_episode)  # near the goal, not back at the start
     assert summary["mean_jerk"] > 0
+    assert "route_share_distance" not in summary  # no demonstrations' routes given
+    # Against demonstrations that went left three times in four: the rollouts' even split is 0.25 off.
+    summary = multimodal_summary(spec, per_episode, cfg.fps, demo_routes=["left", "left", "left", "right"])
+    assert summary["demo_route_counts"] == {"left": 3, "right": 1}
+    assert summary["route_share_distance"] == pytest.approx(0.25)
     # Straight at the obstacle: a blend of the two routes, and no success.
     straight = evaluate_loaded_policy(FixedRoutePolicy(0.0), cfg, [1000], progress=False, return_trajectories=True)
     summary = multimodal_summary(spec, straight["per_episode"], cfg.fps)

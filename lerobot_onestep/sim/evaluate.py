@@ -183,10 +183,14 @@ def evaluate_loaded_policy(
     }
 
 
-def multimodal_summary(spec, per_episode: list[dict[str, Any]], fps: float) -> dict[str, Any]:
+def multimodal_summary(
+    spec, per_episode: list[dict[str, Any]], fps: float, demo_routes: Sequence[str] | None = None
+) -> dict[str, Any]:
     """Mode commitment (fraction of episodes on one of the expert's routes rather than a blend), the count
-    of each route, and the mean jerk of executed trajectories; each episode gets its `route` and `jerk`."""
-    from .pointmass_env import mode_commitment
+    of each route, and the mean jerk of executed trajectories; each episode gets its `route` and `jerk`.
+    With `demo_routes` (the route of each demonstration) also their counts and the route-share distance
+    of the committed rollouts to them (`pointmass_env.route_share_distance`)."""
+    from .pointmass_env import mode_commitment, route_share_distance
 
     for episode in per_episode:
         # Results written before the autoreset row was dropped hold length + 1 states; the last is the
@@ -194,29 +198,41 @@ def multimodal_summary(spec, per_episode: list[dict[str, Any]], fps: float) -> d
         states = episode["states"][: episode["length"]]
         episode.update(spec.episode_metrics(states, fps))
     labels = [e["route"] for e in per_episode]
-    return {
+    summary = {
         "mode_commitment": float(mode_commitment(labels, spec.routes)),
         "route_counts": {label: labels.count(label) for label in sorted(set(labels))},
         "mean_jerk": float(np.mean([e["jerk"] for e in per_episode])),
     }
+    if demo_routes:
+        demo_routes = list(demo_routes)
+        summary["demo_route_counts"] = {route: demo_routes.count(route) for route in sorted(set(demo_routes))}
+        summary["route_share_distance"] = route_share_distance(
+            summary["route_counts"], summary["demo_route_counts"], spec.routes
+        )
+    return summary
 
 
 def _identity(x):
     return x
 
 
-def demo_seeds_of_checkpoint(checkpoint_dir: str | Path, task: str) -> list[int]:
-    """Seeds of the `task` demonstrations a checkpoint was trained on, from the dataset its
-    train_config.json points to (empty when that dataset was not written by `generate_demos`)."""
+def demo_info_of_checkpoint(checkpoint_dir: str | Path, task: str) -> dict[str, Any]:
+    """The `generate_demos` record (seeds, routes, ...) of the `task` demonstrations a checkpoint was trained
+    on, from the dataset its train_config.json points to (empty when that dataset has no such record)."""
     train_config = Path(checkpoint_dir) / "train_config.json"
     if not train_config.exists():
-        return []
+        return {}
     root = json.loads(train_config.read_text()).get("dataset", {}).get("root")
     info_path = Path(root) / DEMO_INFO_FILE if root else None
     if info_path is None or not info_path.exists():
-        return []
+        return {}
     info = json.loads(info_path.read_text())
-    return list(info["seeds"]) if info.get("task") == task else []
+    return info if info.get("task") == task else {}
+
+
+def demo_seeds_of_checkpoint(checkpoint_dir: str | Path, task: str) -> list[int]:
+    """Seeds of the `task` demonstrations a checkpoint was trained on (see `demo_info_of_checkpoint`)."""
+    return list(demo_info_of_checkpoint(checkpoint_dir, task).get("seeds", []))
 
 
 def check_disjoint_seeds(eval_seeds: Iterable[int], demo_seeds: Iterable[int]) -> None:
@@ -338,7 +354,8 @@ def evaluate_policy(
         return_trajectories=return_trajectories or spec.multimodal,
     )
     if spec.multimodal:
-        result.update(multimodal_summary(spec, result["per_episode"], env_cfg.fps))
+        demo_routes = demo_info_of_checkpoint(checkpoint_dir, task).get("routes")
+        result.update(multimodal_summary(spec, result["per_episode"], env_cfg.fps, demo_routes))
         if not return_trajectories:
             for episode in result["per_episode"]:
                 del episode["actions"]

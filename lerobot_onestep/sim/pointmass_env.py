@@ -52,6 +52,7 @@ __all__ = [
     "PointMassExpert",
     "jerk",
     "mode_commitment",
+    "route_share_distance",
     "route_label",
 ]
 
@@ -326,6 +327,36 @@ def mode_commitment(labels, routes=ROUTES) -> float:
     if not labels:
         raise ValueError("mode_commitment needs at least one label; got none.")
     return sum(label in routes for label in labels) / len(labels)
+
+
+def route_share_distance(counts, reference, routes=ROUTES) -> float | None:
+    """How far the routes a policy committed to are from the demonstrations' mix of routes.
+
+    The total-variation distance between the route shares among the committed rollouts (those on one
+    of `routes`; blends are left out, `mode_commitment` counts them) and the shares in `reference`:
+
+        d = 1/2 * sum_r | n_r / sum_r' n_r'  -  m_r / sum_r' m_r' |   over r in `routes`
+
+    0 when the policy takes the routes as often as the demonstrations do, 1 - (demonstrations' share of
+    its route) when it always takes one route: a policy that chooses one mode per observation (ACT with
+    its latent at zero) scores high even when it always succeeds; one that samples the demonstrations'
+    modes scores near 0. None when no rollout committed.
+
+    Args:
+        counts: Route label -> number of rollouts (labels outside `routes`, e.g. "blend", are ignored).
+        reference: Route -> number of demonstrations (e.g. from the demos' `routes` record).
+        routes: The task's routes.
+    """
+    committed = {r: int(counts.get(r, 0)) for r in routes}
+    expected = {r: int(reference.get(r, 0)) for r in routes}
+    if any(n < 0 for n in (*committed.values(), *expected.values())):
+        raise ValueError(f"route_share_distance needs counts >= 0; got {dict(counts)} and {dict(reference)}.")
+    if sum(expected.values()) == 0:
+        raise ValueError(f"route_share_distance needs reference counts on the routes {routes}; got {dict(reference)}.")
+    if sum(committed.values()) == 0:
+        return None
+    n, m = sum(committed.values()), sum(expected.values())
+    return 0.5 * sum(abs(committed[r] / n - expected[r] / m) for r in routes)
 
 
 def jerk(xy: np.ndarray, dt: float = DT) -> float:

@@ -9,7 +9,7 @@ from typing import Any
 
 TABLE_COLUMNS = ("task", "method", "NFE", "success", "95% CI", "mean length", "chunk latency (ms)")
 # Added when any row was scored for mode commitment (the multimodal tasks).
-MULTIMODAL_COLUMNS = ("mode commitment", "routes", "mean jerk")
+MULTIMODAL_COLUMNS = ("mode commitment", "routes", "mean jerk", "route-share distance")
 
 
 def table_row(row: dict[str, Any], multimodal: bool = False, with_step: bool = False) -> list[str]:
@@ -19,9 +19,9 @@ def table_row(row: dict[str, Any], multimodal: bool = False, with_step: bool = F
     if multimodal:
         if "mode_commitment" in row:
             routes = ", ".join(f"{k} {v}" for k, v in row["route_counts"].items())
-            extra = [f"{row['mode_commitment']:.2f}", routes, f"{row['mean_jerk']:.3g}"]
+            extra = [f"{row['mode_commitment']:.2f}", routes, f"{row['mean_jerk']:.3g}", _distance(row)]
         else:
-            extra = ["-", "-", "-"]
+            extra = ["-", "-", "-", "-"]
     return [
         row["task"],
         row["method"],
@@ -33,6 +33,13 @@ def table_row(row: dict[str, Any], multimodal: bool = False, with_step: bool = F
         f"{row['median_chunk_latency_ms']:.1f}",
         *extra,
     ]
+
+
+def _distance(row: dict[str, Any]) -> str:
+    """A row's route-share distance to its demonstrations, "-" when it has none (no committed rollout, or
+    results written before the demonstrations' routes were recorded with them)."""
+    distance = row.get("route_share_distance")
+    return "-" if distance is None else f"{distance:.2f}"
 
 
 def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
@@ -233,9 +240,35 @@ def learning_curve_table(rows: Sequence[dict[str, Any]], task: str) -> str:
     return "\n".join(lines)
 
 
+def route_share_table(rows: Sequence[dict[str, Any]], task: str) -> str:
+    """A markdown table of the routes `task`'s rollouts took, per method and training step: the count of
+    each route and of blends, mode commitment and the route-share distance to the demonstrations
+    (`pointmass_env.route_share_distance`), headed by the demonstrations' own counts; methods in order of
+    appearance, each with its steps together. Empty when no row of `task` was scored for routes."""
+    scored = [r for r in rows if r["task"] == task and "route_counts" in r]
+    if not scored:
+        return ""
+    order = {method: i for i, method in enumerate(dict.fromkeys(r["method"] for r in scored))}
+    scored.sort(key=lambda r: (order[r["method"]], r.get("step") or 0))  # a method's steps together
+    demos = next((r["demo_route_counts"] for r in scored if "demo_route_counts" in r), None)
+    labels = list(dict.fromkeys([*(demos or {}), *(k for r in scored for k in r["route_counts"] if k != "blend")]))
+    labels.append("blend")
+    lines = [
+        "| method | step | " + " / ".join(labels) + " | mode commitment | route-share distance |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    if demos:
+        lines.append("| demonstrations | - | " + " / ".join(str(demos.get(k, 0)) for k in labels) + " | 1.00 | 0.00 |")
+    for r in scored:
+        counts = " / ".join(str(r["route_counts"].get(k, 0)) for k in labels)
+        lines.append(f"| {r['method']} | {r.get('step', '-')} | {counts} | {r['mode_commitment']:.2f} | {_distance(r)} |")
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """`python -m lerobot_onestep.sim.report RESULTS.json [...] [--figure PNG]`: the learning-curve tables
-    of `bench success --eval-at` results (one table per task, rows of all files together) and their figure."""
+    of `bench success --eval-at` results (one table per task, rows of all files together; multimodal tasks
+    also get a table of their routes) and their figure."""
     import argparse
 
     parser = argparse.ArgumentParser(description=main.__doc__)
@@ -247,6 +280,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     for task in dict.fromkeys(r["task"] for r in rows):
         n = {r["n_episodes"] for r in rows if r["task"] == task}
         print(f"**{task}** ({'/'.join(map(str, sorted(n)))} episodes)\n\n{learning_curve_table(rows, task)}\n")
+        if routes := route_share_table(rows, task):
+            print(f"Routes of **{task}**:\n\n{routes}\n")
     if args.figure:
         print(f"Wrote {plot_learning_curves(rows, args.figure, title=args.title)}")
 
