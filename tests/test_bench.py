@@ -147,6 +147,24 @@ def test_latency_json_schema_and_call_counts(tmp_path, capsys):
     assert all_finite(result)
 
 
+def test_latency_times_the_success_tables_diffusion_beside_the_matched_one(capsys):
+    from lerobot_onestep.bench.latency import main
+
+    result = run_latency(
+        quick=True, sizes={"cpu": TINY_MODEL}, diffusion_down_dims_override=TINY_DIFFUSION,
+        act_dim_model_override=TINY_ACT, diffusion_win_width=16, repeats={"cpu": (0, 1), "matmul": (0, 1)},
+    )
+    win = result["diffusion_win"]
+    assert win["down_dims"] == [16, 32, 64] and list(result["diffusion"]["down_dims"]) == list(TINY_DIFFUSION)
+    assert win["ddim10"] > 0 and win["ddpm100"] > win["ddim10"] and win["params"] > 0
+    assert result["ratios"]["onestep_over_diffusion_win10"] == result["onestep_flow"]["cpu"]["1"] / win["ddim10"]
+    # The ratio targets stay against the matched diffusion.
+    assert set(result["targets"]) == {"nfe1_over_nfe10<=0.15", "onestep_over_diffusion100<=0.05"}
+    assert "the success tables' diffusion_win" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--diffusion-win", "wide"])
+
+
 def test_latency_runs_under_bf16_autocast_and_refuses_an_unknown_precision():
     kwargs = {
         "quick": True, "sizes": {"cpu": TINY_MODEL}, "diffusion_down_dims_override": TINY_DIFFUSION,

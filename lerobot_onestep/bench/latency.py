@@ -261,6 +261,7 @@ def run_latency(
     nfes: tuple[int, ...] = NFES,
     diffusion_down_dims_override: tuple[int, ...] | None = None,
     act_dim_model_override: int | None = None,
+    diffusion_win_width: int | None = None,
     repeats: Mapping[str, tuple[int, int]] | None = None,
     seed: int = 0,
     device: str = "cpu",
@@ -280,6 +281,8 @@ def run_latency(
         nfes: numbers of Euler steps; must contain 1 and 10 for the ratios.
         diffusion_down_dims_override: fixed U-Net widths instead of matching the parameter count.
         act_dim_model_override: a fixed ACT width instead of matching the parameter count.
+        diffusion_win_width: also time the success tables' diffusion (U-Net W/2W/4W, not matched to
+            onestep_flow; the bench's diffusion_win methods) in the same round-robin, as `diffusion_win`.
         repeats: {"cpu" | "paper" | "matmul": (warm-up, timed)} overriding the mode's defaults.
         seed: seed of the weights and of the observation.
         device: torch device of the policies ("cpu", "cuda", ...).
@@ -367,6 +370,12 @@ def run_latency(
         act_width = act_dim_model_override
         act_params = param_count(build_act(features, act_width))
     act = build_act(features, act_width, seed).to(device)
+    if diffusion_win_width is not None:
+        win_dims = diffusion_down_dims(diffusion_win_width)
+        diffusion.update({
+            f"win_{name}": build_diffusion(features, win_dims, kind, steps, seed).to(device)
+            for name, (kind, steps) in DIFFUSION_VARIANTS.items()
+        })
     # ACT reads the current observation only (n_obs_steps 1: no time axis).
     act_observation = {key: value[:, -1] for key, value in observation.items()}
 
@@ -403,6 +412,14 @@ def run_latency(
         "params_within_25pct": abs(diffusion_params / target - 1) <= PARAM_MATCH_TOLERANCE,
     }
     result["diffusion"]["flops_per_chunk"] = {"ddim10": ddim_flops, "ddpm100": 10 * ddim_flops}
+    if diffusion_win_width is not None:
+        win_params = param_count(diffusion["win_ddim10"])
+        result["diffusion_win"] = {
+            **{name: measured[f"win_{name}"] for name in DIFFUSION_VARIANTS},
+            "params": win_params,
+            "down_dims": list(win_dims),
+            "params_over_onestep": win_params / target,
+        }
     result["act"] = {
         "ms": measured["act"],
         "params": act_params,
@@ -429,6 +446,9 @@ def run_latency(
         "onestep_over_diffusion10": ref["1"] / result["diffusion"]["ddim10"],
         "onestep_over_act": ref["1"] / result["act"]["ms"],
     }
+    if "diffusion_win" in result:
+        result["ratios"]["onestep_over_diffusion_win100"] = ref["1"] / result["diffusion_win"]["ddpm100"]
+        result["ratios"]["onestep_over_diffusion_win10"] = ref["1"] / result["diffusion_win"]["ddim10"]
     result["targets"] = {f"{name}<={bound}": result["ratios"][name] <= bound for name, bound in TARGETS.items()}
     result["ditx_calls_ok"] = ditx_ok
     result["machine"]["loadavg_1min_at_end"] = round(os.getloadavg()[0], 2)
@@ -456,6 +476,11 @@ def format_table(result: Mapping, nfes: tuple[int, ...] = NFES) -> str:
         f"{'diffusion ' + str(tuple(d['down_dims'])):<24}{d['params'] / 1e6:>9.2f}M  DDPM-100 {d['ddpm100']:.2f} ms, "
         f"DDIM-10 {d['ddim10']:.2f} ms (params {d['params_over_onestep']:.2f}x onestep)"
     )
+    if w := result.get("diffusion_win"):
+        lines.append(
+            f"{'diffusion ' + str(tuple(w['down_dims'])):<24}{w['params'] / 1e6:>9.2f}M  DDPM-100 {w['ddpm100']:.2f} ms, "
+            f"DDIM-10 {w['ddim10']:.2f} ms (the success tables' diffusion_win; {w['params_over_onestep']:.2f}x onestep)"
+        )
     a = result["act"]
     lines.append(
         f"{'act (dim ' + str(a['dim_model']) + ')':<24}{a['params'] / 1e6:>9.2f}M  one pass {a['ms']:.2f} ms "
@@ -481,11 +506,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cuda (default cpu).")
     parser.add_argument("--precision", default="fp32", choices=sorted(PRECISIONS), help="fp32 or bf16 autocast.")
     parser.add_argument("--compile", action="store_true", help="time torch.compile(predict_action_chunk).")
+    parser.add_argument(
+        "--diffusion-win",
+        type=int,
+        metavar="WIDTH",
+        help="also time the success tables' diffusion, U-Net WIDTH/2x/4x (e.g. 128), beside the matched one",
+    )
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     result = run_latency(
-        quick=args.quick, json_path=args.json, device=args.device, precision=args.precision, compile=args.compile
+        quick=args.quick,
+        json_path=args.json,
+        device=args.device,
+        precision=args.precision,
+        compile=args.compile,
+        diffusion_win_width=args.diffusion_win,
     )
     failed = [name for name, ok in result["targets"].items() if not ok]
     if not result["ditx_calls_ok"]:
