@@ -360,10 +360,15 @@ def run_latency(
     else:
         down_dims = tuple(diffusion_down_dims_override)
         diffusion_params = param_count(build_diffusion(features, down_dims))
-    diffusion = {
-        name: build_diffusion(features, down_dims, kind, steps, seed).to(device)
-        for name, (kind, steps) in DIFFUSION_VARIANTS.items()
-    }
+
+    def samplers(dims: tuple[int, ...], prefix: str = "") -> dict[str, DiffusionPolicy]:
+        """One diffusion policy of U-Net `dims` per sampler of DIFFUSION_VARIANTS, named prefix + sampler."""
+        return {
+            prefix + name: build_diffusion(features, dims, kind, steps, seed).to(device)
+            for name, (kind, steps) in DIFFUSION_VARIANTS.items()
+        }
+
+    diffusion = samplers(down_dims)
     if act_dim_model_override is None:
         act_width, act_params = match_act_width(target, features)
     else:
@@ -372,10 +377,7 @@ def run_latency(
     act = build_act(features, act_width, seed).to(device)
     if diffusion_win_width is not None:
         win_dims = diffusion_down_dims(diffusion_win_width)
-        diffusion.update({
-            f"win_{name}": build_diffusion(features, win_dims, kind, steps, seed).to(device)
-            for name, (kind, steps) in DIFFUSION_VARIANTS.items()
-        })
+        diffusion.update(samplers(win_dims, prefix="win_"))
     # ACT reads the current observation only (n_obs_steps 1: no time axis).
     act_observation = {key: value[:, -1] for key, value in observation.items()}
 

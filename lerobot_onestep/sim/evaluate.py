@@ -230,11 +230,6 @@ def demo_info_of_checkpoint(checkpoint_dir: str | Path, task: str) -> dict[str, 
     return info if info.get("task") == task else {}
 
 
-def demo_seeds_of_checkpoint(checkpoint_dir: str | Path, task: str) -> list[int]:
-    """Seeds of the `task` demonstrations a checkpoint was trained on (see `demo_info_of_checkpoint`)."""
-    return list(demo_info_of_checkpoint(checkpoint_dir, task).get("seeds", []))
-
-
 def check_disjoint_seeds(eval_seeds: Iterable[int], demo_seeds: Iterable[int]) -> None:
     """Raise a ValueError if any evaluation seed is also a demonstration seed."""
     overlap = sorted(set(eval_seeds) & set(demo_seeds))
@@ -296,7 +291,9 @@ def evaluate_policy(
     if n_episodes < 1:
         raise ValueError(f"n_episodes={n_episodes} is invalid: expected an integer >= 1.")
     seeds = list(range(seed_start, seed_start + n_episodes))
-    check_disjoint_seeds(seeds, [*demo_seeds_of_checkpoint(checkpoint_dir, task), *exclude_seeds])
+    # The demonstrations' record, read once: its seeds are refused here, its routes score multimodal rollouts.
+    demo_info = demo_info_of_checkpoint(checkpoint_dir, task)
+    check_disjoint_seeds(seeds, [*demo_info.get("seeds", []), *exclude_seeds])
 
     policy_cfg = PreTrainedConfig.from_pretrained(checkpoint_dir)
     policy_cfg.pretrained_path = checkpoint_dir
@@ -354,8 +351,7 @@ def evaluate_policy(
         return_trajectories=return_trajectories or spec.multimodal,
     )
     if spec.multimodal:
-        demo_routes = demo_info_of_checkpoint(checkpoint_dir, task).get("routes")
-        result.update(multimodal_summary(spec, result["per_episode"], env_cfg.fps, demo_routes))
+        result.update(multimodal_summary(spec, result["per_episode"], env_cfg.fps, demo_info.get("routes")))
         if not return_trajectories:
             for episode in result["per_episode"]:
                 del episode["actions"]

@@ -351,11 +351,11 @@ def route_share_distance(counts, reference, routes=ROUTES) -> float | None:
     expected = {r: int(reference.get(r, 0)) for r in routes}
     if any(n < 0 for n in (*committed.values(), *expected.values())):
         raise ValueError(f"route_share_distance needs counts >= 0; got {dict(counts)} and {dict(reference)}.")
-    if sum(expected.values()) == 0:
-        raise ValueError(f"route_share_distance needs reference counts on the routes {routes}; got {dict(reference)}.")
-    if sum(committed.values()) == 0:
-        return None
     n, m = sum(committed.values()), sum(expected.values())
+    if m == 0:
+        raise ValueError(f"route_share_distance needs reference counts on the routes {routes}; got {dict(reference)}.")
+    if n == 0:
+        return None
     return 0.5 * sum(abs(committed[r] / n - expected[r] / m) for r in routes)
 
 
