@@ -117,6 +117,13 @@ def _add_bench_parser(subparsers) -> None:
         "--final-only diffusion_win_ddpm100",
     )
     s.add_argument(
+        "--seeds",
+        default="1000",
+        help="comma-separated lerobot-train training seeds, e.g. 1000,1001,1002: every method is trained once "
+        "per seed on the same demos and evaluated on the same episodes; tables give the mean and spread "
+        "(default 1000, lerobot-train's own)",
+    )
+    s.add_argument(
         "--eval-batch-size",
         type=int,
         default=1,
@@ -224,6 +231,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 parser.error(f"--eval-at must be comma-separated integers; got {args.eval_at!r}")
             if not eval_at or min(eval_at) < 1 or max(eval_at) > args.steps:
                 parser.error(f"--eval-at steps must lie in [1, --steps={args.steps}]; got {args.eval_at!r}")
+        try:
+            seeds = [int(n) for n in args.seeds.split(",") if n.strip()]
+        except ValueError:
+            parser.error(f"--seeds must be comma-separated integers; got {args.seeds!r}")
+        if not seeds or min(seeds) < 0:
+            parser.error(f"--seeds must be one or more integers >= 0; got {args.seeds!r}")
         final_only = [m.strip() for m in args.final_only.split(",") if m.strip()]
         if not_listed := [m for m in final_only if m not in methods]:
             parser.error(f"--final-only names {not_listed}, which --methods does not list ({','.join(methods)}).")
@@ -245,6 +258,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             eval_batch_size=_positive(parser, "--eval-batch-size", args.eval_batch_size),
             eval_at=eval_at,
             final_only=final_only,
+            seeds=seeds,
         )
         return 0
 

@@ -401,7 +401,7 @@ def test_resumed_benchmark_reuses_finished_runs_and_evaluations(monkeypatch, tmp
 
     calls = {"train": [], "eval": []}
 
-    def fake_train(data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume):
+    def fake_train(data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume, seed):
         checkpoint = run_dir / "checkpoints" / f"{stop_at:06d}" / "pretrained_model"
         if resume and checkpoint.exists():
             return checkpoint
@@ -409,7 +409,7 @@ def test_resumed_benchmark_reuses_finished_runs_and_evaluations(monkeypatch, tmp
         (checkpoint / "config.json").write_text("{}")
         if not resume:
             command = benchmark.lerobot_train_command(
-                data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq
+                data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq, seed=seed
             )
             run_dir.with_name(run_dir.name + ".log").write_text(" ".join(command) + "\nstep:1K\n")
         calls["train"].append((run_dir.name, stop_at, resume))
@@ -448,7 +448,7 @@ def test_learning_curve_trains_one_run_and_evaluates_each_checkpoint(monkeypatch
 
     calls = {"train": [], "eval": []}
 
-    def fake_train(data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume):
+    def fake_train(data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume, seed):
         assert (steps, save_freq) == (30, 10)
         checkpoint = run_dir / "checkpoints" / f"{stop_at:06d}" / "pretrained_model"
         checkpoint.mkdir(parents=True, exist_ok=True)
@@ -457,7 +457,7 @@ def test_learning_curve_trains_one_run_and_evaluates_each_checkpoint(monkeypatch
         last.symlink_to(checkpoint.parent.name)
         if not resume:
             command = benchmark.lerobot_train_command(
-                data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq
+                data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq, seed=seed
             )
             run_dir.with_name(run_dir.name + ".log").write_text(" ".join(command) + "\n")
         calls["train"].append((run_dir.name, stop_at, resume))
@@ -509,3 +509,59 @@ def test_learning_curve_trains_one_run_and_evaluates_each_checkpoint(monkeypatch
     assert json.loads((tmp_path / "final_only" / "results.json").read_text())["final_only"] == ["fm10"]
     with pytest.raises(ValueError, match="final_only names \\['maniflow'\\]"):
         benchmark.run_success_benchmark(["push-v3"], ["fm1"], tmp_path, final_only=["maniflow"], **kwargs)
+
+
+def test_bench_success_trains_every_method_once_per_training_seed(monkeypatch, tmp_path):
+    import lerobot_onestep.sim.benchmark as benchmark
+
+    calls = {"train": [], "eval": []}
+
+    def fake_train(data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume, seed):
+        checkpoint = run_dir / "checkpoints" / f"{stop_at:06d}" / "pretrained_model"
+        checkpoint.mkdir(parents=True, exist_ok=True)
+        last = run_dir / "checkpoints" / "last"
+        last.unlink(missing_ok=True)
+        last.symlink_to(checkpoint.parent.name)
+        if not resume:
+            command = benchmark.lerobot_train_command(
+                data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq, seed=seed
+            )
+            run_dir.with_name(run_dir.name + ".log").write_text(" ".join(command) + "\n")
+        calls["train"].append((run_dir.name, stop_at, resume, seed))
+        return checkpoint
+
+    def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, episode_length, batch_size,
+                  config_overrides):
+        calls["eval"].append((checkpoint.parents[2].name, int(checkpoint.parent.name), seed_start))
+        return {"task": task, "num_inference_steps": num_inference_steps, "n_episodes": episodes, "successes": 1,
+                "success_rate": 0.25, "success_ci95": [0.0, 0.5], "mean_episode_length": 9.0,
+                "median_chunk_latency_ms": 1.0, "per_episode": []}
+
+    monkeypatch.setattr(benchmark, "prepare_demos", lambda task, root, *a: root)
+    monkeypatch.setattr(benchmark, "train_policy", fake_train)
+    monkeypatch.setattr(benchmark, "evaluate_policy", fake_eval)
+    kwargs = {"steps": 20, "episodes": 4, "demos": 2, "size": "bench", "eval_at": [10, 20], "seeds": [1000, 7]}
+    rows = benchmark.run_success_benchmark(["push-v3"], ["fm1"], tmp_path, **kwargs)
+    # Budget-major over seeds too; the default seed keeps the plain run name, so older results resume.
+    assert calls["train"] == [("fm", 10, False, 1000), ("fm-seed7", 10, False, 7), ("fm", 20, True, 1000),
+                              ("fm-seed7", 20, True, 7)]
+    # Every seed is evaluated on the same episodes.
+    assert {seed_start for *_, seed_start in calls["eval"]} == {benchmark.DEFAULT_EVAL_SEED_START}
+    assert [(r["step"], r["seed"]) for r in rows] == [(10, 1000), (10, 7), (20, 1000), (20, 7)]
+    assert json.loads((tmp_path / "results.json").read_text())["seeds"] == [1000, 7]
+    assert "--seed=7" in (tmp_path / "train" / "push-v3" / "fm-seed7.log").read_text().splitlines()[0]
+
+    # Adding a seed later trains only that seed's run; the others' evaluations are kept.
+    calls = {"train": [], "eval": []}
+    rows = benchmark.run_success_benchmark(
+        ["push-v3"], ["fm1"], tmp_path, resume=True, **{**kwargs, "seeds": [1000, 7, 8]}
+    )
+    assert [c[0] for c in calls["train"]] == ["fm-seed8", "fm-seed8"]
+    assert len(rows) == 6
+    with pytest.raises(ValueError, match="seeds"):
+        benchmark.run_success_benchmark(["push-v3"], ["fm1"], tmp_path, **{**kwargs, "seeds": [-1]})
+
+
+def test_bench_success_rejects_bad_seeds():
+    with pytest.raises(SystemExit):
+        main(["bench", "success", "--seeds", "1,x"])

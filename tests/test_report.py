@@ -121,3 +121,34 @@ def test_route_table_and_column_show_the_distance_to_the_demonstrations_routes(t
     (tmp_path / "r.json").write_text(json.dumps({"results": rows}))
     main([str(tmp_path / "r.json")])
     assert "Routes of **pointmass-bimodal**" in capsys.readouterr().out
+
+
+def test_several_training_seeds_give_mean_spread_and_each_seed(tmp_path, saved_figures):
+    from lerobot_onestep.sim.report import learning_curve_table, markdown_table, plot_learning_curves, seed_groups
+
+    def seeded(method, step, seed, success, distance=None):
+        r = {**row(1, success, 3.0), "task": "pointmass-bimodal", "method": method, "step": step, "seed": seed,
+             "mode_commitment": 1.0, "route_counts": {"left": 1}, "mean_jerk": 1.0}
+        if distance is not None:
+            r["route_share_distance"] = distance
+        return r
+
+    rows = [seeded("fm10", 1000, s, v, d) for s, v, d in ((1001, 0.8, 0.1), (1000, 0.6, 0.3), (1002, 1.0, None))]
+    rows.append(seeded("act", 1000, 1000, 0.9))
+    fm10, act = seed_groups(rows)
+    assert fm10["seeds"] == [1000, 1001, 1002] and fm10["success"] == [0.6, 0.8, 1.0]
+    assert fm10["mean"] == pytest.approx(0.8) and fm10["sd"] == pytest.approx(0.2)
+    assert (fm10["min"], fm10["max"]) == (0.6, 1.0)
+    assert fm10["route_share_distance"] == pytest.approx(0.2)  # over the seeds that have one
+    assert act["sd"] == 0.0 and act["route_share_distance"] is None
+    table = learning_curve_table(rows, "pointmass-bimodal")
+    assert "| fm10 | 1 | 0.80 ± 0.20 (3 seeds: 0.60/0.80/1.00) / 1.00 |" in table
+    assert "| act | 1 | 0.90 [0.80, 0.95] / 1.00 |" in table  # one seed keeps its Wilson interval
+    assert "| seed |" in markdown_table(rows).replace("seed  ", "seed ")
+    plot_learning_curves(rows, tmp_path / "c.png")
+    (fig,) = saved_figures
+    bars = {c.get_label(): c for c in fig.axes[0].containers}
+    (mean,) = bars["fm10"].lines[0].get_ydata()
+    assert mean == pytest.approx(0.8)
+    segment = bars["fm10"].lines[2][0].get_segments()[0]  # the bar spans the lowest to the highest seed
+    assert [y for _, y in segment] == pytest.approx([0.6, 1.0])

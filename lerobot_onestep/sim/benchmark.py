@@ -22,7 +22,7 @@ from .demos import generate_demos, read_demo_info
 from .evaluate import DEFAULT_EVAL_SEED_START, evaluate_policy
 from .methods import observation_flags, resolve_method, short_run_flags
 from .report import markdown_table, write_report
-from .train import last_checkpoint_step, lerobot_train_command, train_policy
+from .train import DEFAULT_TRAIN_SEED, last_checkpoint_step, lerobot_train_command, train_policy
 
 
 def prepare_demos(
@@ -46,14 +46,19 @@ def prepare_demos(
     )
 
 
-def _same_run(run_dir: Path, data_root: Path, flags: Sequence[str], steps: int, batch_size: int, save_freq: int) -> bool:
+def _same_run(
+    run_dir: Path, data_root: Path, flags: Sequence[str], steps: int, batch_size: int, save_freq: int,
+    seed: int = DEFAULT_TRAIN_SEED,
+) -> bool:
     """Whether the lerobot-train run at `run_dir` (finished or not) was started with exactly the command
     line `train_policy` would use now (the first line of its log), the number of data loader workers
     aside: it does not change what is trained (`train_policy` picks it from the dataset)."""
     log = run_dir.with_name(run_dir.name + ".log")
     if not run_dir.exists() or not log.exists():
         return False
-    command = lerobot_train_command(data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq)
+    command = lerobot_train_command(
+        data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq, seed=seed
+    )
 
     # The log holds the command joined by spaces, and some flags contain spaces themselves (a
     # normalization_mapping), so the workers flag is removed from the joined line, not from a token list.
@@ -207,6 +212,7 @@ def run_success_benchmark(
     eval_batch_size: int = 1,
     eval_at: Sequence[int] | None = None,
     final_only: Sequence[str] = (),
+    seeds: Sequence[int] = (DEFAULT_TRAIN_SEED,),
 ) -> list[dict[str, Any]]:
     """Train every method on the same demonstrations and steps, evaluate each on the same seeds.
 
@@ -229,7 +235,11 @@ def run_success_benchmark(
 
     With `resume`, the evaluations already in `out`/results.json are kept and not rerun, and a run whose
     lerobot-train was started with the same command line continues from its last checkpoint (or is
-    not trained at all when it has the checkpoint an evaluation needs). `eval_batch_size` episodes
+    not trained at all when it has the checkpoint an evaluation needs). `seeds` are lerobot-train's training
+    seeds (its `--seed`: initial weights, data order and training noise): every method is trained once per
+    seed on the same demonstrations and evaluated on the same episodes; each row records its `seed`, and
+    the run of a seed other than DEFAULT_TRAIN_SEED lives in `<run>-seed<S>` (the default seed's keeps the
+    plain name, so results written before seeds existed resume). `eval_batch_size` episodes
     run side by side (a vector env, one batched policy call per step): the rates are those of batch 1,
     the chunk latencies are of a batch (the latency benchmark measures batch 1).
     """
@@ -240,6 +250,9 @@ def run_success_benchmark(
     if eval_steps[0] < 1 or eval_steps[-1] > steps:
         raise ValueError(f"eval_at={list(eval_at or [])} is invalid: expected steps in [1, steps={steps}].")
     save_freq = math.gcd(*eval_steps)
+    seeds = list(dict.fromkeys(seeds))
+    if not seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds):
+        raise ValueError(f"seeds={list(seeds)} is invalid: expected one or more integers >= 0.")
     unknown = sorted(set(final_only) - {m.name for m in resolved})
     if unknown:
         raise ValueError(f"final_only names {unknown}, which are not among the methods {[m.name for m in resolved]}.")
@@ -264,49 +277,55 @@ def run_success_benchmark(
         "episode_length": episode_length,
         "seed_start": seed_start,
         "eval_batch_size": eval_batch_size,
+        "seeds": seeds,
         "train_s": {},
     }
     for task in tasks:
         data_root = prepare_demos(task, out / "data" / task, demos, obs_type, image_size, num_points)
         runs = {}
-        for run in dict.fromkeys(m.run for m in resolved):
-            run_methods = [m for m in resolved if m.run == run]
-            flags = (
-                *run_methods[0].train_flags,
-                *short_run_flags(run_methods[0], steps),
-                *observation_flags(run_methods[0], obs_type, num_points),
-                *extra_flags,
-            )
-            run_dir = out / "train" / task / run
-            # A run stopped before its first checkpoint has nothing to continue from: it starts afresh.
-            continuing = (
-                resume
-                and _same_run(run_dir, data_root, flags, steps, batch_size, save_freq)
-                and last_checkpoint_step(run_dir) is not None
-            )
-            runs[run] = {"methods": run_methods, "flags": flags, "dir": run_dir, "continuing": continuing}
-        # Budget-major: every run reaches a step of the curve before any run goes on to the next one, so
-        # that each budget's comparison is complete as early as possible.
+        for seed in seeds:
+            for run in dict.fromkeys(m.run for m in resolved):
+                run_methods = [m for m in resolved if m.run == run]
+                flags = (
+                    *run_methods[0].train_flags,
+                    *short_run_flags(run_methods[0], steps),
+                    *observation_flags(run_methods[0], obs_type, num_points),
+                    *extra_flags,
+                )
+                run_dir = out / "train" / task / (run if seed == DEFAULT_TRAIN_SEED else f"{run}-seed{seed}")
+                # A run stopped before its first checkpoint has nothing to continue from: it starts afresh.
+                continuing = (
+                    resume
+                    and _same_run(run_dir, data_root, flags, steps, batch_size, save_freq, seed)
+                    and last_checkpoint_step(run_dir) is not None
+                )
+                runs[(run, seed)] = {
+                    "methods": run_methods, "flags": flags, "dir": run_dir, "continuing": continuing, "seed": seed
+                }
+        # Budget-major: every run (of every seed) reaches a step of the curve before any run goes on to the
+        # next one, so that each budget's comparison is complete as early as possible.
         for step in eval_steps:
-            for run, spec in runs.items():
-                # Rows written before learning curves existed were evaluated at the run's last step.
-                done = {(r["task"], r["method"], r.get("step", steps)) for r in rows}
+            for (run, seed), spec in runs.items():
+                # Rows written before learning curves (or seeds) existed were evaluated at the run's last
+                # step (with the default seed).
+                done = {(r["task"], r["method"], r.get("step", steps), r.get("seed", DEFAULT_TRAIN_SEED)) for r in rows}
                 pending = [
                     m for m in spec["methods"]
-                    if (task, m.name, step) not in done and (m.name not in final_only or step == eval_steps[-1])
+                    if (task, m.name, step, seed) not in done
+                    and (m.name not in final_only or step == eval_steps[-1])
                 ]
                 if not pending:
                     continue
                 names = ", ".join(m.name for m in pending)
                 if not spec["continuing"]:
                     _fresh_dir(spec["dir"])
-                print(f"[{task}] training {run} ({names}) to step {step} of {steps} ...", flush=True)
+                print(f"[{task}] training {spec['dir'].name} ({names}) to step {step} of {steps} ...", flush=True)
                 t = time.perf_counter()
                 checkpoint = train_policy(
                     data_root, spec["dir"], spec["flags"], steps=steps, batch_size=batch_size,
-                    save_freq=save_freq, stop_at=step, resume=spec["continuing"],
+                    save_freq=save_freq, stop_at=step, resume=spec["continuing"], seed=seed,
                 )
-                key = f"{task}/{run}"
+                key = f"{task}/{spec['dir'].name}"
                 meta["train_s"][key] = meta["train_s"].get(key, 0.0) + time.perf_counter() - t
                 spec["continuing"] = True
                 for method in pending:
@@ -320,7 +339,9 @@ def run_success_benchmark(
                         batch_size=eval_batch_size,
                         config_overrides=dict(method.eval_config),
                     )
-                    rows.append({"method": method.name, "step": step, "train_flags": list(spec["flags"]), **result})
+                    rows.append({
+                        "method": method.name, "step": step, "seed": seed, "train_flags": list(spec["flags"]), **result
+                    })
                     write_report(rows, out, meta, title=f"Success rates ({steps} steps, {demos} demos)")
                     print(markdown_table(rows[-1:]).splitlines()[-1], flush=True)
     print("\n" + markdown_table(rows) + "\n")

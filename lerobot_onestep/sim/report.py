@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import statistics
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -12,8 +13,54 @@ TABLE_COLUMNS = ("task", "method", "NFE", "success", "95% CI", "mean length", "c
 MULTIMODAL_COLUMNS = ("mode commitment", "routes", "mean jerk", "route-share distance")
 
 
-def table_row(row: dict[str, Any], multimodal: bool = False, with_step: bool = False) -> list[str]:
-    """One evaluation summary (with `method` added) as table cells; `with_step` adds its training step."""
+def seed_groups(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows grouped by (task, method, step) over their training seeds, in order of first appearance.
+
+    Each group has `task`, `method`, `step`, `num_inference_steps`, `seeds` and `success` (the per-seed
+    success rates, in seed order), `mean` and `sd` (the sample standard deviation, 0 for one seed), `min`
+    and `max`, and the means of `mode_commitment` and `route_share_distance` over the seeds that have
+    them (None where none has). Rows written before seeds existed count as one seed, None.
+    """
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["task"], r["method"], r.get("step")), []).append(r)
+    out = []
+    for (task, method, step), members in groups.items():
+        members = sorted(members, key=lambda r: -1 if r.get("seed") is None else r["seed"])
+        success = [r["success_rate"] for r in members]
+
+        def mean_of(key: str) -> float | None:
+            values = [r[key] for r in members if r.get(key) is not None]
+            return statistics.fmean(values) if values else None
+
+        out.append({
+            "task": task,
+            "method": method,
+            "step": step,
+            "num_inference_steps": members[0].get("num_inference_steps"),
+            "seeds": [r.get("seed") for r in members],
+            "success": success,
+            "mean": statistics.fmean(success),
+            "sd": statistics.stdev(success) if len(success) > 1 else 0.0,
+            "min": min(success),
+            "max": max(success),
+            "mode_commitment": mean_of("mode_commitment"),
+            "route_share_distance": mean_of("route_share_distance"),
+        })
+    return out
+
+
+def seed_cell(group: dict[str, Any]) -> str:
+    """A group of `seed_groups` as a table cell: "mean ± sd (n seeds: each seed's rate)"."""
+    each = "/".join(f"{v:.2f}" for v in group["success"])
+    return f"{group['mean']:.2f} ± {group['sd']:.2f} ({len(group['success'])} seeds: {each})"
+
+
+def table_row(
+    row: dict[str, Any], multimodal: bool = False, with_step: bool = False, with_seed: bool = False
+) -> list[str]:
+    """One evaluation summary (with `method` added) as table cells; `with_step` adds its training step,
+    `with_seed` its training seed."""
     low, high = row["success_ci95"]
     extra = []
     if multimodal:
@@ -26,6 +73,7 @@ def table_row(row: dict[str, Any], multimodal: bool = False, with_step: bool = F
         row["task"],
         row["method"],
         *([str(row.get("step", "-"))] if with_step else []),
+        *([str(row.get("seed", "-"))] if with_seed else []),
         "-" if row.get("num_inference_steps") is None else str(row["num_inference_steps"]),
         f"{row['success_rate']:.2f} ({row['successes']}/{row['n_episodes']})",
         f"[{low:.2f}, {high:.2f}]",
@@ -44,12 +92,14 @@ def _distance(row: dict[str, Any]) -> str:
 
 def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     """A GitHub-markdown table of evaluation summaries (with mode commitment, routes and jerk columns
-    when any row has them, and a training-step column when the rows are a learning curve)."""
+    when any row has them, a training-step column when the rows are a learning curve, and a seed column
+    when they come from several training seeds)."""
     multimodal = any("mode_commitment" in r for r in rows)
     with_step = len({r.get("step") for r in rows}) > 1
-    columns = [*TABLE_COLUMNS[:2], *(["step"] if with_step else []), *TABLE_COLUMNS[2:]]
+    with_seed = len({r.get("seed") for r in rows}) > 1
+    columns = [*TABLE_COLUMNS[:2], *(["step"] if with_step else []), *(["seed"] if with_seed else []), *TABLE_COLUMNS[2:]]
     header = [*columns, *(MULTIMODAL_COLUMNS if multimodal else ())]
-    cells = [header, *(table_row(r, multimodal, with_step) for r in rows)]
+    cells = [header, *(table_row(r, multimodal, with_step, with_seed) for r in rows)]
     widths = [max(len(line[i]) for line in cells) for i in range(len(header))]
 
     def fmt(line: list[str]) -> str:
@@ -167,7 +217,9 @@ def write_report(
 
 def plot_learning_curves(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "Learning curves") -> Path:
     """Success rate (with 95% Wilson intervals) and, on multimodal tasks, mode commitment against the
-    training step of each row, one line per method, one column of panels per task."""
+    training step of each row, one line per method, one column of panels per task. A method trained with
+    several seeds is drawn as its mean over the seeds, with bars from the lowest to the highest seed and
+    each seed as a small dot."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -180,20 +232,27 @@ def plot_learning_curves(rows: Sequence[dict[str, Any]], path: str | Path, title
     fig, axes = plt.subplots(n_rows, len(tasks), figsize=(4.2 * len(tasks), 3.0 * n_rows), squeeze=False)
     for j, task in enumerate(tasks):
         for method in methods:
-            points = sorted((r for r in rows if r["task"] == task and r["method"] == method), key=lambda r: r.get("step", 0))
+            mine = [r for r in rows if r["task"] == task and r["method"] == method]
+            points = sorted(seed_groups(mine), key=lambda g: g["step"] or 0)
             if not points:
                 continue
-            steps = [r.get("step", 0) for r in points]
-            success = [r["success_rate"] for r in points]
-            bars = [_error_bar(r) for r in points]
+            steps = [g["step"] or 0 for g in points]
+            success = [g["mean"] for g in points]
+            if any(len(g["success"]) > 1 for g in points):
+                bars = [(g["mean"] - g["min"], g["max"] - g["mean"]) for g in points]
+            else:  # one seed: its 95% Wilson interval
+                bars = [_error_bar(next(r for r in mine if r.get("step") == g["step"])) for g in points]
             # One colour per method across panels: the legend is drawn once, in the first panel.
             color = f"C{methods.index(method) % 10}"
             axes[0, j].errorbar(
                 steps, success, yerr=[[b[0] for b in bars], [b[1] for b in bars]], marker="o", capsize=3,
                 label=method, color=color,
             )
-            if multimodal and all("mode_commitment" in r for r in points):
-                axes[1, j].plot(steps, [r["mode_commitment"] for r in points], marker="o", label=method, color=color)
+            for g in points:
+                if len(g["success"]) > 1:
+                    axes[0, j].scatter([g["step"] or 0] * len(g["success"]), g["success"], s=6, color=color, alpha=0.5)
+            if multimodal and all(g["mode_commitment"] is not None for g in points):
+                axes[1, j].plot(steps, [g["mode_commitment"] for g in points], marker="o", label=method, color=color)
         axes[0, j].set_title(task)
         axes[0, j].set_ylabel("success rate (95% CI)")
         for i in range(n_rows):
@@ -215,7 +274,8 @@ def plot_learning_curves(rows: Sequence[dict[str, Any]], path: str | Path, title
 def learning_curve_table(rows: Sequence[dict[str, Any]], task: str) -> str:
     """One task's learning curves as a compact markdown table: a row per method (in the order of first
     appearance), a column per training step, cells "success [95% CI]" (and "/ mode commitment" on a
-    multimodal task); "-" where a method was not evaluated at a step."""
+    multimodal task); "-" where a method was not evaluated at a step. A cell of several training seeds
+    is `seed_cell`'s "mean ± sd (n seeds: each)", its commitment the seeds' mean."""
     rows = [r for r in rows if r["task"] == task]
     steps = sorted({r.get("step", 0) for r in rows})
     methods = list(dict.fromkeys(r["method"] for r in rows))
@@ -225,12 +285,18 @@ def learning_curve_table(rows: Sequence[dict[str, Any]], task: str) -> str:
         "| --- | --- | " + " | ".join("---" for _ in steps) + " |",
     ]
     for method in methods:
-        by_step = {r.get("step", 0): r for r in rows if r["method"] == method}
+        mine = [r for r in rows if r["method"] == method]
+        by_step = {r.get("step", 0): r for r in mine}
+        groups = {g["step"] if g["step"] is not None else 0: g for g in seed_groups(mine)}
         cells = []
         for step in steps:
-            r = by_step.get(step)
+            r, group = by_step.get(step), groups.get(step)
             if r is None:
                 cells.append("-")
+                continue
+            if len(group["success"]) > 1:
+                commitment = group["mode_commitment"]
+                cells.append(seed_cell(group) + (f" / {commitment:.2f}" if multimodal and commitment is not None else ""))
                 continue
             low, high = r["success_ci95"]
             commitment = f" / {r['mode_commitment']:.2f}" if multimodal and "mode_commitment" in r else ""
@@ -249,19 +315,27 @@ def route_share_table(rows: Sequence[dict[str, Any]], task: str) -> str:
     if not scored:
         return ""
     order = {method: i for i, method in enumerate(dict.fromkeys(r["method"] for r in scored))}
-    scored.sort(key=lambda r: (order[r["method"]], r.get("step") or 0))  # a method's steps together
+    scored.sort(key=lambda r: (order[r["method"]], r.get("step") or 0, r.get("seed") or 0))  # a method's steps together
+    with_seed = len({r.get("seed") for r in scored}) > 1
     demos = next((r["demo_route_counts"] for r in scored if "demo_route_counts" in r), None)
     labels = list(dict.fromkeys([*(demos or {}), *(k for r in scored for k in r["route_counts"] if k != "blend")]))
     labels.append("blend")
+    seed_head, seed_rule = ("seed | ", "--- | ") if with_seed else ("", "")
     lines = [
-        "| method | step | " + " / ".join(labels) + " | mode commitment | route-share distance |",
-        "| --- | --- | --- | --- | --- |",
+        "| method | step | " + seed_head + " / ".join(labels) + " | mode commitment | route-share distance |",
+        "| --- | --- | " + seed_rule + "--- | --- | --- |",
     ]
     if demos:
-        lines.append("| demonstrations | - | " + " / ".join(str(demos.get(k, 0)) for k in labels) + " | 1.00 | 0.00 |")
+        lines.append(
+            "| demonstrations | - | " + ("- | " if with_seed else "") + " / ".join(str(demos.get(k, 0)) for k in labels)
+            + " | 1.00 | 0.00 |"
+        )
     for r in scored:
         counts = " / ".join(str(r["route_counts"].get(k, 0)) for k in labels)
-        lines.append(f"| {r['method']} | {r.get('step', '-')} | {counts} | {r['mode_commitment']:.2f} | {_distance(r)} |")
+        seed = f"{r.get('seed', '-')} | " if with_seed else ""
+        lines.append(
+            f"| {r['method']} | {r.get('step', '-')} | {seed}{counts} | {r['mode_commitment']:.2f} | {_distance(r)} |"
+        )
     return "\n".join(lines)
 
 

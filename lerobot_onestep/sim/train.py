@@ -13,6 +13,8 @@ from pathlib import Path
 from .. import tabular_cache
 from .progress import TrainingProgress
 
+# lerobot-train's own default `--seed`, the training seed of every run unless a benchmark asks for others.
+DEFAULT_TRAIN_SEED = 1000
 # The CPU-sized DiTX (4 layers, 4 heads, 256 wide), as `OneStepFlowConfig.cpu_preset`.
 CPU_MODEL_FLAGS = ("--policy.n_layers=4", "--policy.dim_model=256", "--policy.n_heads=4")
 
@@ -33,7 +35,7 @@ def lerobot_train_command(
     *,
     steps: int,
     batch_size: int,
-    seed: int = 1000,
+    seed: int = DEFAULT_TRAIN_SEED,
     num_workers: int = 1,
     log_freq: int | None = None,
     save_freq: int | None = None,
@@ -92,7 +94,7 @@ def train_policy(
     *,
     steps: int,
     batch_size: int,
-    seed: int = 1000,
+    seed: int = DEFAULT_TRAIN_SEED,
     num_workers: int | None = None,
     echo: bool = True,
     log_freq: int | None = None,
