@@ -25,6 +25,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor
+from torch.nn.attention import SDPBackend, sdpa_kernel
 
 VelocityField = Callable[[Tensor, Tensor, Tensor], Tensor]
 """A velocity field ``v(x, t, dt)`` with ``x`` of shape (B, H, D) and ``t``, ``dt`` of shape (B,)."""
@@ -323,6 +324,88 @@ def rcaf_loss(v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None) -> 
     """
     _check_action_pair("v_pred", v_pred, "v_target", v_target)
     return masked_mean((v_pred - v_target).square(), valid).mean()
+
+
+# ========= MeanFlow: the average-velocity identity ============
+
+
+MEANFLOW_VELOCITIES = ("data", "model")
+"""Instantaneous velocities of `meanflow_target`: the sample's conditional ``x1 - x0`` (MeanFlow, MP1) or the
+network's own ``network(x_t, t, 0)``."""
+
+
+def meanflow_target(
+    network: VelocityField,
+    x0: Tensor,
+    x1: Tensor,
+    t_start: Tensor,
+    span: Tensor,
+    *,
+    velocity: str = "model",
+) -> tuple[Tensor, Tensor]:
+    """The MeanFlow target (Geng et al. 2025, Eq. 6; MP1 for 1-NFE manipulation) for the span-conditioned output.
+
+    The span-conditioned output ``u(x, t, dt)`` is the average velocity over ``[t, t + dt]`` of the flow
+    through ``x`` at ``t`` (``t = 0`` noise, ``t = 1`` data, the input at the *start* of the span):
+    ``dt u(x_t, t, dt) = int_t^{t + dt} v(x_s, s) ds``. Holding the end ``tau = t + dt`` fixed and
+    differentiating in the start time ``t`` along the trajectory gives ``-u + dt D u = -v``, the identity
+
+        u(x_t, t, dt) = v(x_t, t) + dt * D u,    D u = d_x u . v + d_t u - d_dt u,
+
+    and the target ``v_target = sg(v + dt * D u)``, with ``D u`` one forward-mode
+    ``torch.func.jvp`` of ``network`` at ``(x_t, t, dt)`` along the tangents ``(v, 1, -1)``. (MeanFlow writes
+    ``u = v - (t - r) du/dt``: its time runs from data at 0 to noise at 1 and the span is ``[r, t]``.) The
+    exact average velocity is a fixed point of this target whatever the data; at ``dt = 0`` the target is
+    ``v`` itself.
+
+    ``velocity`` selects the instantaneous velocity ``v`` (both in the identity and as the jvp's tangent):
+
+    * ``"data"``: the sample's conditional OT velocity ``x1 - x0`` (MeanFlow, MP1). The target is affine in
+      ``v``, so its mean given ``x_t`` is the target built on the marginal velocity: unbiased, but it carries
+      the variance of ``x1`` given ``x_t``.
+    * ``"model"`` (default): the network's own instantaneous velocity ``network(x_t, t, 0)``, the marginal
+      velocity the flow part trains; one more network call and no variance from ``x1``. Measured reason in
+      docs/method.md ("MeanFlow").
+
+    The jvp runs with scaled-dot-product attention held to its math backend
+    (``torch.nn.attention.sdpa_kernel``): the fused CPU kernel has no forward-mode derivative.
+
+    Args:
+        network: average-velocity field ``u(x, t, dt)`` the jvp goes through; only called under
+            ``torch.no_grad``. Its ``dt = 0`` output is the instantaneous velocity.
+        x0: (B, H, D) noise.
+        x1: (B, H, D) expert action chunk.
+        t_start: (B,) start time ``t`` of the span, ``t >= 0``.
+        span: (B,) span ``dt >= 0`` with ``t_start + span <= 1``.
+        velocity: one of `MEANFLOW_VELOCITIES` (default "model").
+
+    Returns:
+        (x_t, v_target), both detached, of shape (B, H, D): the OT-path state at ``t_start`` (Eq. 2), the
+        student's input, and its target.
+    """
+    if velocity not in MEANFLOW_VELOCITIES:
+        raise ValueError(f"velocity must be one of {MEANFLOW_VELOCITIES}, got {velocity!r}")
+    _check_action_pair("x0", x0, "x1", x1)
+    _check_times("t_start", t_start, x0.shape[0])
+    _check_times("span", span, x0.shape[0])
+    if bool((span < 0).any()):
+        raise ValueError(f"span must be >= 0 elementwise, got min {span.min().item()}")
+    if bool((t_start < 0).any()):
+        raise ValueError(f"t_start must be >= 0 elementwise, got min {t_start.min().item()}")
+    if bool((t_start + span > 1.0 + _TIME_TOLERANCE).any()):
+        raise ValueError(
+            f"t_start + span must be <= 1 elementwise, got max {(t_start + span).max().item()}"
+        )
+
+    with torch.no_grad():
+        t_b = _per_sample(t_start, x0)
+        x_t = (1.0 - t_b) * x0 + t_b * x1
+        v = x1 - x0 if velocity == "data" else network(x_t, t_start, torch.zeros_like(span))
+        tangents = (v, torch.ones_like(t_start), -torch.ones_like(span))
+        with sdpa_kernel(SDPBackend.MATH):
+            _, du = torch.func.jvp(network, (x_t, t_start, span), tangents)
+        v_target = v + _per_sample(span, x0) * du
+    return x_t.detach(), v_target.detach()
 
 
 # ========= DTFC: Dual-Timestep Frequency Consistency ============

@@ -11,6 +11,7 @@ import torch.nn.functional as F  # noqa: N812
 from torch import Tensor
 
 from lerobot_onestep.losses import (
+    MEANFLOW_VELOCITIES,
     RCAFTarget,
     cfm_loss,
     cfm_terms,
@@ -20,6 +21,7 @@ from lerobot_onestep.losses import (
     flow_matching_loss,
     maniflow_target,
     masked_mean,
+    meanflow_target,
     rcaf_loss,
     rcaf_target,
     spectral_relative_error,
@@ -725,3 +727,101 @@ def test_cfm_shared_noise_needs_the_noise_and_a_known_name() -> None:
         cfm_terms(v, v, negatives="shared_noise")
     with pytest.raises(ValueError, match="negatives"):
         cfm_terms(v, v, negatives="random")
+
+
+# ========= MeanFlow target ============
+
+
+def _polynomial_field(x: Tensor, t: Tensor, dt: Tensor) -> Tensor:
+    """u(x, t, dt) = 0.5 t x - 2 dt^2 + 0.3 t: D u = 0.5 t v + 0.5 x + 0.3 + 4 dt along (v, 1, -1)."""
+    t_b, dt_b = t[:, None, None], dt[:, None, None]
+    return 0.5 * t_b * x - 2.0 * dt_b**2 + 0.3 * t_b
+
+
+@pytest.mark.parametrize("velocity", ["data", "model"])
+def test_meanflow_target_matches_the_identity_on_a_hand_checked_field(velocity: str) -> None:
+    x0, x1 = _randn(3, 4, 2, seed=40), _randn(3, 4, 2, seed=41)
+    t = torch.tensor([0.0, 0.25, 0.6], dtype=DTYPE)
+    dt = torch.tensor([1.0, 0.5, 0.0], dtype=DTYPE)
+    x_t, v_target = meanflow_target(_polynomial_field, x0, x1, t, dt, velocity=velocity)
+    for b, (tb, dtb) in enumerate(zip(t.tolist(), dt.tolist(), strict=True)):
+        xt = (1 - tb) * x0[b] + tb * x1[b]
+        v = x1[b] - x0[b] if velocity == "data" else 0.5 * tb * xt + 0.3 * tb  # u(x_t, t, 0)
+        du = 0.5 * tb * v + 0.5 * xt + 0.3 + 4.0 * dtb
+        torch.testing.assert_close(x_t[b], xt)
+        torch.testing.assert_close(v_target[b], v + dtb * du)
+    # At dt = 0 the target is the instantaneous velocity itself.
+    expected = x1[2] - x0[2] if velocity == "data" else _polynomial_field(x_t[2:], t[2:], dt[2:])[0]
+    torch.testing.assert_close(v_target[2], expected)
+
+
+def test_meanflow_target_default_is_the_model_velocity() -> None:
+    x0, x1 = _randn(2, 4, 2, seed=42), _randn(2, 4, 2, seed=43)
+    t, dt = torch.tensor([0.1, 0.3], dtype=DTYPE), torch.tensor([0.9, 0.4], dtype=DTYPE)
+    default = meanflow_target(_curved_teacher, x0, x1, t, dt)
+    explicit = meanflow_target(_curved_teacher, x0, x1, t, dt, velocity="model")
+    for a, b in zip(default, explicit, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_meanflow_target_carries_no_gradient() -> None:
+    layer = torch.nn.Linear(2, 2, dtype=DTYPE)
+
+    def network(x: Tensor, t: Tensor, dt: Tensor) -> Tensor:
+        return layer(x) * (1 + t[:, None, None]) - dt[:, None, None]
+
+    x0 = _randn(2, 3, 2).requires_grad_(True)
+    x1 = _randn(2, 3, 2, seed=1)
+    for velocity in MEANFLOW_VELOCITIES:
+        out = meanflow_target(network, x0, x1, torch.tensor([0.0, 0.5], dtype=DTYPE),
+                              torch.tensor([1.0, 0.2], dtype=DTYPE), velocity=velocity)
+        assert not any(tensor.requires_grad for tensor in out)
+
+
+def test_meanflow_target_differentiates_through_ditx_attention() -> None:
+    """The jvp through DiTX (its scaled-dot-product attention has no forward-mode derivative on the fused
+    CPU kernel) agrees with reverse mode: w . (J v) == (J^T w) . v for a random w."""
+    from lerobot_onestep.ditx import DiTX
+
+    torch.manual_seed(0)
+    net = DiTX(action_dim=2, horizon=8, dim_model=32, n_layers=2, n_heads=4, timestep_embed_dim=16)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.normal_(0.0, 0.05)
+    cond = torch.randn(3, 2, 32)
+
+    def network(x: Tensor, t: Tensor, dt: Tensor) -> Tensor:
+        return net(x, t, dt, cond)
+
+    x0, x1 = torch.randn(3, 8, 2), torch.randn(3, 8, 2)
+    t, dt = torch.tensor([0.0, 0.2, 0.5]), torch.tensor([1.0, 0.5, 0.25])
+    x_t, v_target = meanflow_target(network, x0, x1, t, dt, velocity="data")
+    v = x1 - x0
+    du = (v_target - v) / dt[:, None, None]
+
+    w = torch.randn(3, 8, 2)
+    x_r, t_r, dt_r = x_t.clone().requires_grad_(True), t.clone().requires_grad_(True), dt.clone().requires_grad_(True)
+    g_x, g_t, g_dt = torch.autograd.grad((network(x_r, t_r, dt_r) * w).sum(), (x_r, t_r, dt_r))
+    reverse = (g_x * v).sum() + g_t.sum() - g_dt.sum()
+    torch.testing.assert_close((w * du).sum(), reverse, rtol=1e-4, atol=1e-4)
+    assert du.abs().max() > 0
+
+
+@pytest.mark.parametrize(
+    ("t_start", "span", "name"),
+    [([0.0, -0.1], [0.5, 0.5], "t_start"), ([0.0, 0.1], [0.5, -0.1], "span"), ([0.5, 0.6], [0.5, 0.5], "t_start \\+ span")],
+)
+def test_meanflow_target_rejects_bad_times(t_start: list[float], span: list[float], name: str) -> None:
+    x = _randn(2, 3, 2)
+    with pytest.raises(ValueError, match=name):
+        meanflow_target(lambda x, t, dt: x, x, x, torch.tensor(t_start, dtype=DTYPE), torch.tensor(span, dtype=DTYPE))
+
+
+def test_meanflow_target_rejects_bad_shapes_and_unknown_velocity() -> None:
+    x, t = _randn(2, 3, 2), torch.tensor([0.1, 0.2], dtype=DTYPE)
+    with pytest.raises(ValueError, match="velocity"):
+        meanflow_target(lambda x, t, dt: x, x, x, t, t, velocity="teacher")
+    with pytest.raises(ValueError, match="same shape"):
+        meanflow_target(lambda x, t, dt: x, x, _randn(2, 4, 2), t, t)
+    with pytest.raises(ValueError, match="span must have shape"):
+        meanflow_target(lambda x, t, dt: x, x, x, t, t[:1])
