@@ -11,10 +11,10 @@ from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from .losses import CFM_NEGATIVES, RCAF_ANCHORS, RCAF_FORMS, RCAF_TAILS
+from .losses import CFM_NEGATIVES, MEANFLOW_VELOCITIES, RCAF_ANCHORS, RCAF_FORMS, RCAF_TAILS
 from .pointcloud import OBS_POINT_CLOUD, POINT_CLOUD_CHANNELS
 
-CONSISTENCY_TARGETS = ("rcaf", "maniflow")
+CONSISTENCY_TARGETS = ("rcaf", "maniflow", "meanflow")
 POINT_CLOUD_ENCODERS = ("dp3",)
 NONFINITE_ACTION_MODES = ("raise", "hold")
 
@@ -96,8 +96,11 @@ class OneStepFlowConfig(PreTrainedConfig):
             part; without it the flow part uses plain flow matching (paper Eq. 3).
             With all three switches off the objective is plain conditional flow matching over the whole
             batch, the 10-step baseline of the paper's ablation.
-        consistency_target: Target of the consistency part: "rcaf" (the paper) or "maniflow" (ManiFlow's
-            consistency-flow target, the predecessor it is compared against).
+        consistency_target: Target of the consistency part: "rcaf" (the paper), "maniflow" (ManiFlow's
+            consistency-flow target, the predecessor it is compared against) or "meanflow" (not in the paper:
+            MeanFlow's average-velocity identity u = v + dt (d_x u . v + d_t u - d_dt u) as MP1 uses it,
+            `losses.meanflow_target`, its total derivative a jvp through the EMA teacher; spans and starts
+            are sampled as for RCAF, `rcaf_query_fraction` included).
         flow_batch_ratio: Fraction r_flow of each batch used for the flow part (CFM + DTFC); the rest
             is the consistency part. Paper: 0.75.
         dt_min: Smallest span sampled for RCAF, span ~ U[dt_min, 1]. Not given in the paper; 0.05 keeps
@@ -121,6 +124,10 @@ class OneStepFlowConfig(PreTrainedConfig):
             linearly from 0 to 1; 0 means the model velocity from the first step. Ignored by the others.
         rcaf_query_fraction: Share of the consistency part drawn exactly at (t_s, dt) = (0, 1), the only
             query of 1-NFE inference; the rest keeps dt ~ U[dt_min, 1], t_s ~ U[0, 1 - dt]. 0: the paper.
+            The MeanFlow target samples its spans and starts the same way.
+        meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
+            the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
+            variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.
         freq_weight: lambda_freq, the base weight of the DTFC loss. Paper: 0.2.
         freq_warmup_steps: Optimizer steps of DTFC's linear curriculum alpha_curr = min(1, step /
             freq_warmup_steps). The paper warms up for 200 of 1010 epochs (about 20% of training); our
@@ -203,6 +210,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     rcaf_tail: str = "span"
     rcaf_anchor_warmup_steps: int = 0
     rcaf_query_fraction: float = 0.0
+    meanflow_velocity: str = "model"
     freq_weight: float = 0.2
     freq_warmup_steps: int = 20_000
     focal_alpha: float = 2.0
@@ -348,6 +356,7 @@ class OneStepFlowConfig(PreTrainedConfig):
             is_real(self.rcaf_query_fraction) and 0 <= self.rcaf_query_fraction <= 1,
             "a number in [0, 1]",
         )
+        check("meanflow_velocity", self.meanflow_velocity in MEANFLOW_VELOCITIES, f"one of {MEANFLOW_VELOCITIES}")
         check("cfm_negatives", self.cfm_negatives in CFM_NEGATIVES, f"one of {CFM_NEGATIVES}")
         check("freq_weight", is_real(self.freq_weight) and self.freq_weight >= 0, "a number >= 0")
         check("freq_warmup_steps", is_int(self.freq_warmup_steps) and self.freq_warmup_steps >= 0, "an integer >= 0")

@@ -403,15 +403,29 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             def teacher(x: Tensor, t: Tensor, dt: Tensor) -> Tensor:
                 return self.ema_model.velocity(x, t, dt, teacher_cond)
 
-            if cfg.consistency_target == "rcaf":
+            if cfg.consistency_target in ("rcaf", "meanflow"):
                 span = cfg.dt_min + (1 - cfg.dt_min) * torch.rand(n_cons, generator=gen, device=device)
                 t_s = (1 - span) * torch.rand(n_cons, generator=gen, device=device)
                 # Query coverage: a share of the part sits exactly at (t_s, span) = (0, 1), the only point
                 # 1-NFE inference queries (uniform spans and starts reach it with probability 0).
-                anchor_weight = self.anchor_weight()
                 at_query = torch.rand(n_cons, generator=gen, device=device) < cfg.rcaf_query_fraction
                 span = torch.where(at_query, torch.ones_like(span), span)
                 t_s = torch.where(at_query, torch.zeros_like(t_s), t_s)
+            if cfg.consistency_target == "meanflow":
+                # The jvp goes through the EMA teacher, not the student under stop-gradient as in MeanFlow:
+                # the target is built from the network's own derivative, and the EMA's lag keeps it from
+                # moving with every step it drives (as in consistency training); the warmed-up EMA tracks the
+                # student closely early on, and at convergence the two are the same fixed point. It is the
+                # EMA's field whatever `teacher` is: the identity constrains the network being trained.
+                def average_velocity(x: Tensor, t: Tensor, dt: Tensor) -> Tensor:
+                    return self.ema_model.velocity(x, t, dt, teacher_cond)
+
+                x_s, v_target_c = losses.meanflow_target(
+                    average_velocity, x0_c, x1_c, t_s, span, velocity=cfg.meanflow_velocity
+                )
+                info["meanflow_target_rms"] = v_target_c.square().mean().sqrt().item()
+            elif cfg.consistency_target == "rcaf":
+                anchor_weight = self.anchor_weight()
                 rcaf = losses.rcaf_target(
                     teacher,
                     x0_c,

@@ -290,6 +290,38 @@ def test_maniflow_target_option(features):
     assert torch.isfinite(loss) and "loss_maniflow" in info and "rcaf_xi_max" not in info
 
 
+@pytest.mark.parametrize("velocity", ["data", "model"])
+def test_meanflow_target_trains_the_student_through_a_detached_target(features, monkeypatch, velocity):
+    policy = make_policy(features, consistency_target="meanflow", meanflow_velocity=velocity, rcaf_query_fraction=1.0)
+    randomise_heads(policy)
+    calls, targets = [], []
+    original_target, original_loss = losses.meanflow_target, losses.rcaf_loss
+
+    def spy_target(network, x0, x1, t_start, span, **kwargs):
+        calls.append({"t_start": t_start.clone(), "span": span.clone(), **kwargs})
+        return original_target(network, x0, x1, t_start, span, **kwargs)
+
+    def spy_loss(v_pred, v_target, valid=None):
+        targets.append(v_target)
+        return original_loss(v_pred, v_target, valid)
+
+    monkeypatch.setattr(losses, "meanflow_target", spy_target)
+    monkeypatch.setattr(losses, "rcaf_loss", spy_loss)
+    loss, info = policy.train().forward(make_batch(batch_size=16))
+    assert torch.isfinite(loss) and {"loss_meanflow", "meanflow_target_rms"} <= set(info)
+    assert "rcaf_xi_max" not in info and "rcaf_target_rms" not in info
+    (call,) = calls
+    assert call["velocity"] == velocity
+    # rcaf_query_fraction has the same meaning: the whole part at the 1-NFE query (t, dt) = (0, 1).
+    assert torch.equal(call["t_start"], torch.zeros_like(call["t_start"]))
+    assert torch.equal(call["span"], torch.ones_like(call["span"]))
+    (v_target,) = targets
+    assert not v_target.requires_grad and info["meanflow_target_rms"] > 0
+    loss.backward()
+    assert all(p.grad is None for p in policy.ema_model.parameters())
+    assert policy.model.ditx.head.weight.grad.abs().sum() > 0
+
+
 def test_training_noise_is_a_function_of_seed_and_step(features):
     policy = make_policy(features).train()
     batch = make_batch()
