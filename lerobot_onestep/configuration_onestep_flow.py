@@ -8,15 +8,18 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim import AdamWConfig
-from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig, LRSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+from .errors import OneStepFlowConfigError
 from .losses import CFM_NEGATIVES, MEANFLOW_VELOCITIES, RCAF_ANCHORS, RCAF_FORMS, RCAF_TAILS
 from .pointcloud import OBS_POINT_CLOUD, POINT_CLOUD_CHANNELS
+from .schedule import WarmupStableDecaySchedulerConfig
 
 CONSISTENCY_TARGETS = ("rcaf", "maniflow", "meanflow")
 POINT_CLOUD_ENCODERS = ("dp3",)
 NONFINITE_ACTION_MODES = ("raise", "hold")
+SCHEDULER_TYPES = ("cosine", "wsd")
 
 
 @PreTrainedConfig.register_subclass("onestep_flow")
@@ -124,6 +127,14 @@ class OneStepFlowConfig(PreTrainedConfig):
             linearly from 0 to 1; 0 means the model velocity from the first step. Ignored by the others.
         rcaf_query_fraction: Share of the consistency part drawn exactly at (t_s, dt) = (0, 1), the only
             query of 1-NFE inference; the rest keeps dt ~ U[dt_min, 1], t_s ~ U[0, 1 - dt]. 0: the paper.
+        teacher_path: Two-stage distillation (not in the paper): a finished onestep_flow checkpoint directory
+            (`.../checkpoints/<step>/pretrained_model`, typically plain flow matching, the fm10 of the
+            benchmark) that replaces the EMA teacher in the consistency part's target, frozen, and whose
+            weights (the EMA's, if it acts with them) initialise the student at step 0. It must share the
+            student's features, architecture and normalisation statistics (the same dataset); a flow-matching
+            teacher needs a target that queries it at dt = 0 only, the distillation recipe (`rcaf_anchor=model`,
+            `rcaf_form=direct`, `rcaf_tail=instantaneous`). Read only by training: a saved student does not
+            need the teacher to act. None: one-stage training with the EMA teacher.
             The MeanFlow target samples its spans and starts the same way.
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
@@ -144,9 +155,17 @@ class OneStepFlowConfig(PreTrainedConfig):
         optimizer_eps: AdamW epsilon.
         optimizer_weight_decay: AdamW weight decay.
         optimizer_grad_clip_norm: Gradient clipping norm applied by lerobot-train.
-        scheduler_warmup_steps: Linear learning-rate warm-up steps (scaled down for shorter runs).
-        scheduler_decay_steps: Length of the cosine decay (scaled down for shorter runs).
-        scheduler_decay_lr: Learning rate at the end of the cosine decay.
+        scheduler_type: Learning-rate schedule: "cosine", LeRobot's cosine decay with warm-up over
+            `scheduler_decay_steps` (the paper's kind; a shorter run gets the whole decay compressed into
+            it, so a 1,000-step run spends most of its steps far below the peak), or "wsd", warm-up,
+            stable at `optimizer_lr`, then a cosine decay to `scheduler_decay_lr` over the last
+            `scheduler_decay_fraction` of the run, whatever its length (`lerobot_onestep.schedule`).
+        scheduler_warmup_steps: Linear learning-rate warm-up steps ("cosine": scaled down for shorter
+            runs; "wsd": at most 5% of the run).
+        scheduler_decay_steps: Length of the cosine decay (scaled down for shorter runs); "cosine" only.
+        scheduler_decay_lr: Learning rate at the end of the decay.
+        scheduler_decay_fraction: Share of the run, at its end, over which "wsd" decays; 0 keeps the
+            peak to the end (a constant learning rate after the warm-up). Ignored by "cosine".
     """
 
     # Inputs / output structure.
@@ -210,6 +229,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     rcaf_tail: str = "span"
     rcaf_anchor_warmup_steps: int = 0
     rcaf_query_fraction: float = 0.0
+    teacher_path: str | None = None
     meanflow_velocity: str = "model"
     freq_weight: float = 0.2
     freq_warmup_steps: int = 20_000
@@ -228,6 +248,8 @@ class OneStepFlowConfig(PreTrainedConfig):
     scheduler_warmup_steps: int = 500
     scheduler_decay_steps: int = 100_000
     scheduler_decay_lr: float = 5e-6
+    scheduler_type: str = "cosine"
+    scheduler_decay_fraction: float = 0.1
 
     # LeRobot's default (True) makes lerobot-train fail without a repo id.
     push_to_hub: bool = False
@@ -246,7 +268,8 @@ class OneStepFlowConfig(PreTrainedConfig):
     def _validate_values(self) -> None:
         def check(name: str, ok: bool, expected: str) -> None:
             if not ok:
-                raise ValueError(
+                # Not a ValueError: draccus would replace the message with its generic one (see errors.py).
+                raise OneStepFlowConfigError(
                     f"OneStepFlowConfig.{name}={getattr(self, name)!r} is invalid: expected {expected}."
                 )
 
@@ -264,8 +287,8 @@ class OneStepFlowConfig(PreTrainedConfig):
             f"an integer in [1, horizon={self.horizon}]",
         )
         for key, mode in self.normalization_mapping.items():
-            if key not in FeatureType.__members__ or not isinstance(mode, (NormalizationMode, str)):
-                raise ValueError(
+            if key not in FeatureType.__members__ or mode not in {*NormalizationMode, *(m.value for m in NormalizationMode)}:
+                raise OneStepFlowConfigError(
                     f"OneStepFlowConfig.normalization_mapping has entry {key!r}: {mode!r}; expected keys among "
                     f"{list(FeatureType.__members__)} mapped to one of {[m.value for m in NormalizationMode]}."
                 )
@@ -358,6 +381,11 @@ class OneStepFlowConfig(PreTrainedConfig):
         )
         check("meanflow_velocity", self.meanflow_velocity in MEANFLOW_VELOCITIES, f"one of {MEANFLOW_VELOCITIES}")
         check("cfm_negatives", self.cfm_negatives in CFM_NEGATIVES, f"one of {CFM_NEGATIVES}")
+        check(
+            "teacher_path",
+            self.teacher_path is None or (isinstance(self.teacher_path, str) and self.teacher_path and self.use_rcaf),
+            "None, or a checkpoint directory with use_rcaf=True (the teacher serves the consistency part)",
+        )
         check("freq_weight", is_real(self.freq_weight) and self.freq_weight >= 0, "a number >= 0")
         check("freq_warmup_steps", is_int(self.freq_warmup_steps) and self.freq_warmup_steps >= 0, "an integer >= 0")
         check("focal_alpha", is_real(self.focal_alpha) and self.focal_alpha >= 0, "a number >= 0")
@@ -374,6 +402,17 @@ class OneStepFlowConfig(PreTrainedConfig):
             "scheduler_decay_steps",
             is_int(self.scheduler_decay_steps) and self.scheduler_decay_steps >= 1,
             "an integer >= 1",
+        )
+        check("scheduler_type", self.scheduler_type in SCHEDULER_TYPES, f"one of {SCHEDULER_TYPES}")
+        check(
+            "scheduler_decay_lr",
+            is_real(self.scheduler_decay_lr) and self.scheduler_decay_lr >= 0,
+            "a number >= 0",
+        )
+        check(
+            "scheduler_decay_fraction",
+            is_real(self.scheduler_decay_fraction) and 0 <= self.scheduler_decay_fraction <= 1,
+            "a number in [0, 1]",
         )
 
     @property
@@ -401,7 +440,14 @@ class OneStepFlowConfig(PreTrainedConfig):
             grad_clip_norm=self.optimizer_grad_clip_norm,
         )
 
-    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+    def get_scheduler_preset(self) -> LRSchedulerConfig:
+        if self.scheduler_type == "wsd":
+            return WarmupStableDecaySchedulerConfig(
+                num_warmup_steps=self.scheduler_warmup_steps,
+                peak_lr=self.optimizer_lr,
+                decay_lr=self.scheduler_decay_lr,
+                decay_fraction=self.scheduler_decay_fraction,
+            )
         return CosineDecayWithWarmupSchedulerConfig(
             num_warmup_steps=self.scheduler_warmup_steps,
             num_decay_steps=self.scheduler_decay_steps,

@@ -8,10 +8,8 @@ built and tested without network access.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from huggingface_hub import ModelCard, ModelCardData
@@ -41,11 +39,13 @@ PAPER_BIBTEX = f"""@misc{{chen_onestep_visuomotor_policy,
   note   = {{Preprint}}
 }}"""
 
-# Where `lerobot-onestep bench` results are looked for when no figures are passed: inside the package
-# (if it ever ships them as package data), then the source checkout's docs/bench_results/.
-BENCH_RESULT_DIRS = (
-    Path(__file__).resolve().parent / "bench_results",
-    Path(__file__).resolve().parent.parent / "docs" / "bench_results",
+# The card does not embed the project's reference figures: docs/bench_results is not in the wheel, and a
+# card written from a wheel and one written from a checkout must say the same. It says where they are.
+REFERENCE_FIGURES = (
+    "Reference figures for the method, measured on the package's benchmark setups (not on this checkpoint), "
+    "are in the lerobot-onestep repository's `docs/benchmarks.md`, each table beside the `lerobot-onestep "
+    "bench` command that produced it and the JSON it wrote (`docs/bench_results/`). They are not part of the "
+    "installed package."
 )
 MAX_BENCH_ROWS = 60
 NO_BENCHMARKS = "No benchmark figures recorded for this checkpoint."
@@ -231,22 +231,7 @@ def _benchmark_section(benchmarks: Mapping[str, Any] | None) -> str:
     if benchmarks:
         rows = _figures(benchmarks)
         return "\n".join(["## Benchmarks", "", "Figures measured on this checkpoint:", "", _figure_table(rows)])
-    lines = ["## Benchmarks", "", NO_BENCHMARKS]
-    for path in shipped_bench_results():
-        try:
-            result = json.loads(path.read_text())
-        except (OSError, ValueError):
-            continue  # a half-written or foreign file is no reason to fail a push
-        rows = _figures(result)
-        if rows:
-            lines += [
-                "",
-                f"Reference figures from `lerobot-onestep bench`, shipped with the package as "
-                f"`{path.parent.name}/{path.name}`: measured on the package's benchmark setups, not on this checkpoint.",
-                "",
-                _figure_table(rows),
-            ]
-    return "\n".join(lines)
+    return "\n".join(["## Benchmarks", "", NO_BENCHMARKS, "", REFERENCE_FIGURES])
 
 
 def _usage_section(config: OneStepFlowConfig, dataset_meta: LeRobotDatasetMetadata | None) -> str:
@@ -341,11 +326,6 @@ def _dataset_tasks(dataset_meta: LeRobotDatasetMetadata | None) -> list[str]:
 
 
 # ========= benchmark figures =========
-
-
-def shipped_bench_results() -> list[Path]:
-    """JSON results of `lerobot-onestep bench` that ship with the package, in a stable order."""
-    return [path for folder in BENCH_RESULT_DIRS if folder.is_dir() for path in sorted(folder.glob("*.json"))]
 
 
 def _figures(value: Any, prefix: str = "", in_list: bool = False) -> list[tuple[str, Any]]:

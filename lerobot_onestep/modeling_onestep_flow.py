@@ -17,15 +17,44 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 
 from . import losses
+from .checkpoint import check_before_load, earlier_checkpoint_hint
 from .configuration_onestep_flow import OneStepFlowConfig, flow_part_size
 from .ditx import DiTX
 from .encoders import ObservationEncoder
+from .errors import CheckpointError, OneStepFlowConfigError
 from .pointcloud import OBS_POINT_CLOUD
 
 logger = logging.getLogger(__name__)
 
 # ManiFlow samples its consistency start times from this grid (arXiv 2509.01819).
 MANIFLOW_TIME_GRID = tuple(i / 10 for i in range(10))
+
+
+def nonfinite_frames(batch: dict[str, Tensor], key: str, first_offset: int) -> str:
+    """Where the NaN/inf of training tensor batch[key] (B, T, ...) come from, as " at dataset index i
+    (episode e, frame f), ..." from the `index`, `episode_index` and `frame_index` LeRobot's dataset adds to
+    every sample; "" when the batch does not carry them (inference). Step s of the window is the frame
+    index + first_offset + s (the config's delta indices); padded steps are skipped when others are bad.
+    """
+    index = batch.get("index")
+    value = batch[key]
+    if not isinstance(index, Tensor) or value.ndim < 2 or index.shape[:1] != value.shape[:1]:
+        return ""
+    bad = ~torch.isfinite(value.reshape(*value.shape[:2], -1)).all(-1)  # (B, T)
+    pad = batch.get(f"{key}_is_pad")
+    if isinstance(pad, Tensor) and pad.shape == bad.shape:
+        bad = torch.where((bad & ~pad.bool()).any(1, keepdim=True), bad & ~pad.bool(), bad)
+    places = []
+    for b in bad.any(1).nonzero().flatten().tolist():
+        step = first_offset + int(bad[b].nonzero()[0])
+        where = [f"episode {int(batch['episode_index'][b])}"] if isinstance(batch.get("episode_index"), Tensor) else []
+        if isinstance(batch.get("frame_index"), Tensor):
+            where.append(f"frame {int(batch['frame_index'][b]) + step}")
+        place = f"index {int(index[b]) + step}" + (f" ({', '.join(where)})" if where else "")
+        if place not in places:  # every sample whose window holds the bad frame points at it
+            places.append(place)
+    more = f" (+{len(places) - 5} more)" if len(places) > 5 else ""
+    return f" at dataset {'; '.join(places[:5])}{more}"
 
 
 class OneStepFlowModel(nn.Module):
@@ -78,6 +107,10 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         # the data loader consumed from the global RNG. Drawn from the global RNG (lerobot-train seeds it).
         self.register_buffer("noise_seed", torch.randint(0, 2**62, (), dtype=torch.long))
         self._generators: dict[torch.device, torch.Generator] = {}
+        # Two-stage distillation (`teacher_path`): the frozen teacher, loaded by the first training step. Kept
+        # out of the module tree (not in the state dict, not moved by .to()): a saved student acts without it.
+        self._dataset_stats = kwargs.get("dataset_stats")
+        object.__setattr__(self, "_frozen_teacher", None)
         self.reset()
 
     @classmethod
@@ -89,8 +122,14 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         """
         from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
 
+        # A broken config.json, a wrong "type" and (when lerobot-train resumes) a damaged training_state/
+        # are named here: LeRobot's own errors for them do not name the file.
+        config_file = check_before_load(pretrained_name_or_path, read_config=kwargs.get("config") is None)
         try:
             return super().from_pretrained(pretrained_name_or_path, *args, **kwargs)
+        except OneStepFlowConfigError as err:
+            where = config_file or f"config.json of {pretrained_name_or_path}"
+            raise OneStepFlowConfigError(f"{where}: {err} Correct the field in that file.") from None
         except (EntryNotFoundError, LocalEntryNotFoundError) as err:
             revision = kwargs.get("revision") or "main"
             raise FileNotFoundError(
@@ -111,7 +150,10 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         try:
             state = load_file(model_file, device="cpu")
         except Exception as err:  # corrupt or truncated file
-            raise ValueError(f"Could not read the onestep_flow checkpoint {model_file}: {err}") from err
+            raise CheckpointError(
+                f"Could not read the onestep_flow checkpoint {model_file}: {err}. The file is truncated or "
+                f"corrupt.{earlier_checkpoint_hint(model_file)}"
+            ) from None
         expected = model.state_dict()
         missing = sorted(set(expected) - set(state))
         unexpected = sorted(set(state) - set(expected))
@@ -203,6 +245,35 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             return 1.0
         return min(1.0, int(self.optimizer_step.item()) / self.config.freq_warmup_steps)
 
+    # ========= two-stage distillation =========
+
+    def consistency_teacher(self, device: torch.device) -> OneStepFlowModel:
+        """The network that builds the consistency target: the EMA teacher, or with `teacher_path` the frozen
+        finished checkpoint (loaded and checked on first use; see `lerobot_onestep.teacher`)."""
+        if self.config.teacher_path is None:
+            return self.ema_model
+        if self._frozen_teacher is None:
+            from . import teacher as frozen
+
+            path = self.config.teacher_path
+            teacher_config = frozen.load_teacher_config(path, self.config)
+            frozen.check_statistics(path, self._dataset_stats)
+            model = OneStepFlowModel(self.config)
+            model.load_state_dict(frozen.teacher_state(path, teacher_config), strict=True)
+            model.requires_grad_(False).eval()
+            object.__setattr__(self, "_frozen_teacher", model)
+        return self._frozen_teacher.to(device)
+
+    @torch.no_grad()
+    def initialise_from_teacher(self, device: torch.device) -> None:
+        """Copy the frozen teacher's weights into the student and its EMA (in place, so the optimizer keeps
+        its parameters); done once, by the first optimizer step of a run with `teacher_path`."""
+        teacher = self.consistency_teacher(device)
+        for module in (self.model, self.ema_model):
+            for mine, theirs in zip(module.state_dict().values(), teacher.state_dict().values(), strict=True):
+                mine.copy_(theirs)
+        logger.info("onestep_flow: student initialised from the teacher %s.", self.config.teacher_path)
+
     # ========= input checking =========
 
     def _observation_window(self, batch: dict[str, Tensor], reject_unknown: bool = False) -> dict[str, Tensor]:
@@ -252,7 +323,9 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             # A data-dependent check would split a compiled predict_action_chunk into several graphs;
             # under torch.compile, select_action has already checked the frame and checks the output.
             if not torch.compiler.is_compiling() and not torch.isfinite(value).all():
-                raise ValueError(f"Input feature '{key}' contains NaN or inf values.")
+                where = nonfinite_frames({**batch, key: value}, key, 1 - n_obs)
+                fix = " Fix or drop those frames in the dataset." if where else ""
+                raise ValueError(f"Input feature '{key}' contains NaN or inf values{where}.{fix}")
             window[key] = value
         batch_sizes = {key: value.shape[0] for key, value in window.items()}
         if len(set(batch_sizes.values())) > 1:
@@ -350,7 +423,9 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         if x1.ndim != 3 or tuple(x1.shape[1:]) != expected:
             raise ValueError(f"'{ACTION}' has shape {tuple(x1.shape)}; expected (B, {expected[0]}, {expected[1]}).")
         if not torch.isfinite(x1).all():
-            raise ValueError(f"'{ACTION}' contains NaN or inf values.")
+            where = nonfinite_frames(batch, ACTION, 0)
+            fix = " Fix or drop those frames in the dataset." if where else ""
+            raise ValueError(f"'{ACTION}' contains NaN or inf values{where}.{fix}")
         b = x1.shape[0]
         # lerobot-train keeps an epoch's last, partial batch (drop_last=False): a batch too small to split
         # into a flow part (>= 2 samples for CFM's in-batch negatives) and a consistency part trains the
@@ -369,6 +444,10 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         pad = batch.get(f"{ACTION}_is_pad")
         valid = torch.ones(x1.shape[:2], dtype=torch.bool, device=x1.device) if pad is None else ~pad.bool()
         device = x1.device
+
+        # 0. Two-stage distillation starts from the finished teacher's weights.
+        if cfg.teacher_path is not None and int(self.optimizer_step.item()) == 0 and self.training:
+            self.initialise_from_teacher(device)
 
         # 1. Encode observations once; every student call below reuses these tokens.
         cond = self.model.encode(window)
@@ -397,11 +476,12 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         if use_consistency:
             x0_c, x1_c = x0[cons], x1[cons]
             n_cons = b - n_flow
+            teacher_model = self.consistency_teacher(device)
             with torch.no_grad():
-                teacher_cond = self.ema_model.encode({k: v[cons] for k, v in window.items()})
+                teacher_cond = teacher_model.encode({k: v[cons] for k, v in window.items()})
 
             def teacher(x: Tensor, t: Tensor, dt: Tensor) -> Tensor:
-                return self.ema_model.velocity(x, t, dt, teacher_cond)
+                return teacher_model.velocity(x, t, dt, teacher_cond)
 
             if cfg.consistency_target in ("rcaf", "meanflow"):
                 span = cfg.dt_min + (1 - cfg.dt_min) * torch.rand(n_cons, generator=gen, device=device)

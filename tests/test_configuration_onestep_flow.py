@@ -10,6 +10,7 @@ import pytest
 from lerobot.configs import PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_onestep import OneStepFlowConfig
+from lerobot_onestep.errors import OneStepFlowConfigError
 
 
 def test_registered_under_onestep_flow():
@@ -114,7 +115,7 @@ def test_delta_indices():
     ],
 )
 def test_invalid_values_name_field_and_value(field, value):
-    with pytest.raises(ValueError) as err:
+    with pytest.raises(OneStepFlowConfigError) as err:
         OneStepFlowConfig(**{field: value})
     assert f"OneStepFlowConfig.{field}" in str(err.value)
     assert repr(value) in str(err.value) or str(value) in str(err.value)

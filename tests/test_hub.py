@@ -218,9 +218,8 @@ def test_push_model_to_hub_uploads_card_weights_and_configs_only(tmp_path, fake_
     make_pre_post_processors(loaded.config, pretrained_path=REPO_ID)
 
 
-def test_card_benchmark_figures_come_from_arguments_or_shipped_results_never_invented(tmp_path, monkeypatch):
+def test_card_benchmark_figures_come_from_arguments_only_and_the_card_says_where_the_reference_ones_are():
     config = small_config()
-    monkeypatch.setattr(hub, "BENCH_RESULT_DIRS", (tmp_path / "none",))
     text = hub.make_model_card(config, "user/data").text
     assert hub.NO_BENCHMARKS in text
     benchmarks_part = text[text.index("## Benchmarks") : text.index("## How to use")]
@@ -231,20 +230,9 @@ def test_card_benchmark_figures_come_from_arguments_or_shipped_results_never_inv
     assert "| `push-v3.success (1 NFE)` | 0.82 |" in given
     assert hub.NO_BENCHMARKS not in given
 
-    results = tmp_path / "bench_results"
-    results.mkdir()
-    (results / "success.json").write_text(
-        json.dumps({"steps": 1500, "results": [{"task": "push-v3", "method": "onestep_flow", "num_inference_steps": 1,
-                                                "success_rate": 0.6, "episodes": [{"success": True}] * 3}]})
-    )
-    (results / "broken.json").write_text("{not json")
-    monkeypatch.setattr(hub, "BENCH_RESULT_DIRS", (results,))
-    shipped = hub.make_model_card(config, "user/data").text
-    assert hub.NO_BENCHMARKS in shipped  # the shipped figures are the method's, not this checkpoint's
-    assert "not on this checkpoint" in shipped
-    assert "| `results[push-v3/onestep_flow/NFE 1].success_rate` | 0.6 |" in shipped
-    assert "| `steps` | 1500 |" in shipped
-    assert "episodes" not in shipped.split("## Benchmarks")[1].split("## How to use")[0]
+    # The checkout's docs/bench_results are not embedded (a wheel has none): the card says where they are.
+    assert (Path(hub.__file__).parents[1] / "docs" / "bench_results").is_dir()
+    assert hub.REFERENCE_FIGURES in text and "docs/benchmarks.md" in text
 
 
 def test_card_is_built_offline_without_validation(monkeypatch):
