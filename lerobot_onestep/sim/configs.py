@@ -27,6 +27,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # gymnasium id of `lerobot_onestep.sim.metaworld_env.MetaWorldEnv`; the task is a keyword argument.
 GYM_ID = "lerobot_onestep/MetaWorld-v0"
 OBS_TYPES = ("state", "pixels_state")
+# Cameras and the robot's own joint positions only, as a real robot records them (LeRobot's gym envs use
+# this name): no `environment_state`. Offered by the SO-101 env (`so101_config.SO101_OBS_TYPES`).
+PIXELS_AGENT_POS = "pixels_agent_pos"
 # Meta-World also renders point clouds from depth cameras (`pointcloud_camera.MetaWorldPointCloud`).
 METAWORLD_OBS_TYPES = (*OBS_TYPES, "pointcloud_state")
 POINT_CLOUD_KEY = "observation.point_cloud"  # = lerobot_onestep.pointcloud.OBS_POINT_CLOUD
@@ -42,6 +45,17 @@ if GYM_ID not in gym.registry:
     gym.register(id=GYM_ID, entry_point="lerobot_onestep.sim.metaworld_env:MetaWorldEnv")
 
 
+def has_cameras(obs_type: str) -> bool:
+    """Whether observations of `obs_type` include camera images ("pixels_state", "pixels_agent_pos")."""
+    return obs_type in ("pixels_state", PIXELS_AGENT_POS)
+
+
+def has_environment_state(obs_type: str) -> bool:
+    """Whether observations of `obs_type` include the privileged `environment_state` (all but
+    "pixels_agent_pos")."""
+    return obs_type != PIXELS_AGENT_POS
+
+
 def check_env_arguments(env: str, obs_type: str, obs_types: tuple[str, ...], episode_length: int, horizon: int) -> None:
     """Raise a ValueError naming the argument if `obs_type` or `episode_length` is invalid for `env`."""
     if obs_type not in obs_types:
@@ -51,14 +65,16 @@ def check_env_arguments(env: str, obs_type: str, obs_types: tuple[str, ...], epi
 
 
 def observation_spaces(
-    agent_pos_dim: int, env_state_dim: int, cameras: list[str] | None = None, image_size: int = 96
+    agent_pos_dim: int, env_state_dim: int | None, cameras: list[str] | None = None, image_size: int = 96
 ) -> dict[str, spaces.Space]:
     """The gymnasium spaces of the observations every benchmark env shares (see `OneStepSimEnvConfig`):
-    unbounded float32 agent_pos and environment_state, and uint8 images of `cameras` when given."""
+    unbounded float32 agent_pos and environment_state (left out when `env_state_dim` is None), and uint8
+    images of `cameras` when given."""
     observation: dict[str, spaces.Space] = {
         "agent_pos": spaces.Box(-np.inf, np.inf, shape=(agent_pos_dim,), dtype=np.float32),
-        "environment_state": spaces.Box(-np.inf, np.inf, shape=(env_state_dim,), dtype=np.float32),
     }
+    if env_state_dim is not None:
+        observation["environment_state"] = spaces.Box(-np.inf, np.inf, shape=(env_state_dim,), dtype=np.float32)
     if cameras:
         observation["pixels"] = spaces.Dict(
             {camera: spaces.Box(0, 255, shape=(image_size, image_size, 3), dtype=np.uint8) for camera in cameras}
@@ -77,22 +93,23 @@ class OneStepSimEnvConfig(EnvConfig):
 
     A subclass names its gymnasium id, observation sizes and horizon in the class variables below and
     checks its `task` in `validate_task`; the gymnasium env it points to takes exactly `gym_kwargs` and
-    returns dict observations "agent_pos" (AGENT_POS_DIM,), "environment_state" (ENV_STATE_DIM,) and,
-    with obs_type="pixels_state", "pixels": {camera: (image_size, image_size, 3) uint8}, with
-    `info["is_success"]` set on the step that succeeds (which terminates the episode).
+    returns dict observations "agent_pos" (AGENT_POS_DIM,), "environment_state" (ENV_STATE_DIM,; not with
+    obs_type="pixels_agent_pos") and, with a camera obs_type, "pixels": {camera: (image_size, image_size,
+    3) uint8}, with `info["is_success"]` set on the step that succeeds (which terminates the episode).
 
     Observations (gymnasium keys -> LeRobot keys through `features_map`):
-        agent_pos -> observation.state; environment_state -> observation.environment_state;
-        pixels/<camera> -> observation.images.<camera> (only with obs_type="pixels_state").
+        agent_pos -> observation.state; environment_state -> observation.environment_state (not with
+        "pixels_agent_pos"); pixels/<camera> -> observation.images.<camera> (with "pixels_state" and
+        "pixels_agent_pos").
 
     Args:
         task: The env's task name.
         fps: Control rate.
         episode_length: Steps before an episode is truncated; at most MAX_EPISODE_LENGTH. An episode
             terminates earlier, as a success, as soon as the env's `info["is_success"]` is set.
-        obs_type: One of OBS_TYPES: "state" (agent_pos + environment_state) or "pixels_state" (the same
-            plus cameras).
-        image_size: Height and width of the camera observations (obs_type="pixels_state").
+        obs_type: One of OBS_TYPES: "state" (agent_pos + environment_state), "pixels_state" (the same
+            plus cameras) or, where offered, "pixels_agent_pos" (cameras + agent_pos only).
+        image_size: Height and width of the camera observations (camera obs_types).
         camera_name: Camera(s) for the observations, comma-separated.
         render_size: Height and width of the frames `render()` returns, which lerobot-eval writes to
             its videos.
@@ -133,15 +150,18 @@ class OneStepSimEnvConfig(EnvConfig):
         for attr in ("image_size", "render_size", "fps"):
             if getattr(self, attr) < 1:
                 raise ValueError(f"{name}.{attr}={getattr(self, attr)} is invalid: expected >= 1.")
-        if (self.obs_type == "pixels_state" or self.camera_name.strip()) and not parse_cameras(self.camera_name):
+        if (has_cameras(self.obs_type) or self.camera_name.strip()) and not parse_cameras(self.camera_name):
             raise ValueError(
                 f"{name}.camera_name={self.camera_name!r} is invalid: expected one or more comma-separated "
                 "camera names."
             )
         self.features[ACTION] = PolicyFeature(type=FeatureType.ACTION, shape=(self.ACTION_DIM,))
         self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(self.AGENT_POS_DIM,))
-        self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(self.ENV_STATE_DIM,))
-        if self.obs_type == "pixels_state":
+        if has_environment_state(self.obs_type):
+            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(self.ENV_STATE_DIM,))
+        else:
+            self.features_map.pop("environment_state", None)
+        if has_cameras(self.obs_type):
             for camera in parse_cameras(self.camera_name):
                 self.features[f"pixels/{camera}"] = PolicyFeature(
                     type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)
