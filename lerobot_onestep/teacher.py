@@ -1,0 +1,125 @@
+"""A finished onestep_flow checkpoint as the frozen teacher of two-stage distillation.
+
+With `OneStepFlowConfig.teacher_path`, the consistency part's target is built by this teacher instead of
+the EMA of the student being trained, and the student starts from the teacher's weights: a 10-step
+flow-matching checkpoint is distilled into a 1-NFE policy whose one-step target is right from the first
+step (the EMA teacher of one-stage training is still learning the field it bootstraps on).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from .configuration_onestep_flow import OneStepFlowConfig
+
+# Fields that must agree for the teacher to read the student's observation window and for its weights to
+# fit the student's network (the student is initialised from them).
+ARCHITECTURE_FIELDS = (
+    "n_obs_steps", "horizon", "dim_model", "n_layers", "n_heads", "mlp_ratio", "timestep_embed_dim",
+    "vision_backbone", "use_group_norm", "use_separate_rgb_encoder_per_camera", "crop_shape",
+    "point_cloud_encoder", "point_cloud_num_points", "use_point_cloud_color", "point_cloud_hidden_dims",
+)
+# Targets that call the teacher with spans dt > 0; a flow-matching teacher (use_rcaf=False) never learnt them.
+def span_queries(config: OneStepFlowConfig) -> list[str]:
+    """The settings of `config` under which its consistency target queries the teacher at spans dt > 0."""
+    if config.consistency_target != "rcaf":
+        return [f"consistency_target={config.consistency_target!r}"]
+    out = []
+    if config.rcaf_form == "residual":
+        out.append("rcaf_form='residual' (its long-span prediction)")
+    if config.rcaf_tail == "span":
+        out.append("rcaf_tail='span'")
+    return out
+
+
+def _features(config: OneStepFlowConfig) -> dict[str, tuple]:
+    features = {**(config.input_features or {}), **(config.output_features or {})}
+    return {key: (ft.type.value if hasattr(ft.type, "value") else str(ft.type), tuple(ft.shape)) for key, ft in features.items()}
+
+
+def load_teacher_config(path: str | Path, student: OneStepFlowConfig) -> OneStepFlowConfig:
+    """The teacher checkpoint's config, checked against the student's: an onestep_flow checkpoint with the
+    same features and architecture, and a target the teacher can serve. Errors name the path and the fix."""
+    path = Path(path)
+    config_file = path / "config.json"
+    if not config_file.is_file() or not (path / "model.safetensors").is_file():
+        raise FileNotFoundError(
+            f"OneStepFlowConfig.teacher_path={str(path)!r}: expected a checkpoint directory with config.json "
+            "and model.safetensors (a lerobot-train run's checkpoints/<step>/pretrained_model)."
+        )
+    try:
+        kind = json.loads(config_file.read_text()).get("type")
+    except json.JSONDecodeError as err:
+        raise ValueError(f"OneStepFlowConfig.teacher_path: {config_file} is not valid JSON ({err}).") from None
+    if kind != "onestep_flow":
+        raise ValueError(
+            f"OneStepFlowConfig.teacher_path: {config_file} is a {kind!r} checkpoint; the teacher must be an "
+            "onestep_flow checkpoint (for example one trained with --policy.use_rcaf=false --policy.use_dtfc=false "
+            "--policy.use_cfm=false, plain flow matching)."
+        )
+    teacher = OneStepFlowConfig.from_pretrained(path)
+    differ = [
+        f"{name}: teacher {getattr(teacher, name)!r}, student {getattr(student, name)!r}"
+        for name in ARCHITECTURE_FIELDS
+        if getattr(teacher, name) != getattr(student, name)
+    ]
+    if _features(teacher) != _features(student):
+        differ.append(f"features: teacher {_features(teacher)}, student {_features(student)}")
+    if differ:
+        raise ValueError(
+            f"OneStepFlowConfig.teacher_path={str(path)!r} does not match the student: " + "; ".join(differ)
+            + ". Train the student with the teacher's architecture and on the teacher's dataset."
+        )
+    if not teacher.use_rcaf and (queries := span_queries(student)):
+        raise ValueError(
+            f"OneStepFlowConfig.teacher_path={str(path)!r} is a flow-matching checkpoint (use_rcaf=False), which "
+            f"never learnt span-conditioned velocities, but the student's target queries them: {', '.join(queries)}. "
+            "Use the distillation recipe: --policy.rcaf_anchor=model --policy.rcaf_form=direct "
+            "--policy.rcaf_tail=instantaneous --policy.recursive_steps=9."
+        )
+    return teacher
+
+
+def teacher_state(path: str | Path, teacher: OneStepFlowConfig) -> dict[str, Tensor]:
+    """The weights the teacher acts with (its EMA's when it acts with the EMA), keyed as in
+    `OneStepFlowModel`'s state dict."""
+    from safetensors.torch import load_file
+
+    model_file = Path(path) / "model.safetensors"
+    try:
+        state = load_file(str(model_file), device="cpu")
+    except Exception as err:  # truncated or corrupt
+        raise ValueError(f"OneStepFlowConfig.teacher_path: could not read {model_file}: {err}") from None
+    prefix = "ema_model." if teacher.use_ema_for_inference else "model."
+    weights = {k.removeprefix(prefix): v for k, v in state.items() if k.startswith(prefix)}
+    if not weights:
+        raise ValueError(f"OneStepFlowConfig.teacher_path: {model_file} holds no '{prefix}*' weights.")
+    return weights
+
+
+def check_statistics(path: str | Path, dataset_stats: dict | None) -> None:
+    """Refuse a teacher whose normalisation statistics differ from the student's dataset: its velocities
+    live in its own normalised action space. Skipped when either side has none to compare."""
+    if not dataset_stats:
+        return
+    from safetensors.torch import load_file
+
+    files = sorted(Path(path).glob("policy_preprocessor_step_*normalizer*.safetensors"))
+    if not files:
+        return
+    stats = load_file(str(files[0]))
+    for key, value in stats.items():
+        feature, _, stat = key.rpartition(".")
+        if feature not in dataset_stats or stat not in dataset_stats[feature]:
+            continue
+        ours = torch.as_tensor(dataset_stats[feature][stat], dtype=value.dtype).reshape(value.shape)
+        if not torch.allclose(ours, value, rtol=1e-4, atol=1e-6):
+            raise ValueError(
+                f"OneStepFlowConfig.teacher_path={str(path)!r} was trained with other normalisation statistics "
+                f"({feature} {stat}: teacher {value.flatten()[:4].tolist()}..., this dataset "
+                f"{ours.flatten()[:4].tolist()}...); distil on the teacher's own dataset."
+            )
