@@ -4,7 +4,7 @@ Importing this package registers `onestep_flow` with LeRobot's policy registry. 
 automatically through the discovery module `lerobot_policy_onestep_flow`.
 """
 
-from . import tabular_cache, torchcodec_notice
+from . import frame_cache, tabular_cache, torchcodec_notice
 from .configuration_onestep_flow import OneStepFlowConfig
 # Registers the preprocessor's input check, which a saved `policy_preprocessor.json` names: loading one
 # needs it registered (cheap: LeRobot's processors are already imported by the config).
@@ -16,6 +16,8 @@ from .sim import OneStepMetaworldEnvConfig
 torchcodec_notice.install()
 # With LEROBOT_ONESTEP_TABULAR_CACHE=1 (bench runs set it), state-only datasets serve items from tensors.
 tabular_cache.install()
+# With LEROBOT_ONESTEP_FRAME_CACHE=1 (bench runs set it), camera datasets serve decoded frames from memory.
+frame_cache.install()
 
 __version__ = "0.1.0"
 __all__ = [

@@ -43,6 +43,14 @@ class TabularColumns:
         self._episodes = episodes
         self._bounds: dict[int, tuple[int, int]] = {}
 
+    def keys(self) -> list[str]:
+        """The keys of an item's features (`frame_cache.FrameColumns` adds its cameras)."""
+        return list(self.columns)
+
+    def rows(self, key: str, indices: int | list[int]) -> torch.Tensor:
+        """Feature `key` at relative row `indices` (one row for an int, stacked rows for a list)."""
+        return self.columns[key][indices]
+
     def episode_bounds(self, ep_idx: int) -> tuple[int, int]:
         """`(dataset_from_index, dataset_to_index)` of episode `ep_idx`, read once from the metadata."""
         if ep_idx not in self._bounds:
@@ -67,14 +75,15 @@ def cacheable(reader) -> bool:
     return not meta.video_keys and not meta.camera_keys and reader._image_transforms is None
 
 
-def cached_get_item(reader, idx: int) -> dict:
-    """LeRobot's `DatasetReader.get_item(idx)` for a tabular dataset, from the reader's column tensors."""
-    cache = reader.__dict__.get("_onestep_tabular")
-    if cache is None or cache.source is not reader.hf_dataset:
-        cache = TabularColumns(reader.hf_dataset, reader._meta.episodes)
-        reader._onestep_tabular = cache
-    columns = cache.columns
-    item = {key: column[idx] for key, column in columns.items()}
+def cached_get_item(reader, idx: int, cache: TabularColumns | None = None) -> dict:
+    """LeRobot's `DatasetReader.get_item(idx)` for a tabular dataset, from the reader's column tensors
+    (or from `cache`, which `frame_cache` passes with the decoded camera frames in it)."""
+    if cache is None:
+        cache = reader.__dict__.get("_onestep_tabular")
+        if cache is None or cache.source is not reader.hf_dataset:
+            cache = TabularColumns(reader.hf_dataset, reader._meta.episodes)
+            reader._onestep_tabular = cache
+    item = {key: cache.rows(key, idx) for key in cache.keys()}
     if reader.delta_indices is not None:
         abs_idx = int(item["index"])
         ep_start, ep_end = cache.episode_bounds(int(item["episode_index"]))
@@ -84,7 +93,7 @@ def cached_get_item(reader, idx: int) -> dict:
         for key, deltas in reader.delta_indices.items():
             absolute = [min(ep_end - 1, max(ep_start, abs_idx + delta)) for delta in deltas]
             relative = absolute if to_relative is None else [to_relative[i] for i in absolute]
-            item[key] = columns[key][relative]
+            item[key] = cache.rows(key, relative)
             item[f"{key}_is_pad"] = torch.BoolTensor(
                 [(abs_idx + delta < ep_start) or (abs_idx + delta >= ep_end) for delta in deltas]
             )

@@ -12,7 +12,7 @@ from tqdm import tqdm
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
-from .configs import POINT_CLOUD_KEY, parse_cameras
+from .configs import POINT_CLOUD_KEY, PIXELS_AGENT_POS, has_cameras, has_environment_state, parse_cameras
 from .tasks import SimTask, get_task
 
 # Written next to LeRobot's own metadata; LeRobotDataset leaves other files in meta/ alone.
@@ -30,25 +30,30 @@ ACTION_NAMES = ["dx", "dy", "dz", "grip"]
 
 
 def dataset_features(
-    task: SimTask, obs_type: str, image_size: int, cameras: list[str], num_points: int = 512
+    task: SimTask,
+    obs_type: str,
+    image_size: int,
+    cameras: list[str],
+    num_points: int = 512,
+    use_videos: bool = False,
 ) -> dict[str, dict]:
-    """LeRobotDataset feature spec for a task's env observations under their LeRobot names."""
+    """LeRobotDataset feature spec for a task's env observations under their LeRobot names: no
+    `observation.environment_state` with "pixels_agent_pos", cameras as "video" or "image" features."""
     names = task.dataset_names()
-    features = {
-        OBS_STATE: {"dtype": "float32", "shape": (len(names["state"]),), "names": names["state"]},
-        OBS_ENV_STATE: {
+    features = {OBS_STATE: {"dtype": "float32", "shape": (len(names["state"]),), "names": names["state"]}}
+    if has_environment_state(obs_type):
+        features[OBS_ENV_STATE] = {
             "dtype": "float32",
             "shape": (len(names["environment_state"]),),
             "names": names["environment_state"],
-        },
-        ACTION: {"dtype": "float32", "shape": (len(names["action"]),), "names": names["action"]},
-    }
+        }
+    features[ACTION] = {"dtype": "float32", "shape": (len(names["action"]),), "names": names["action"]}
     if obs_type == "pointcloud_state":
         features[POINT_CLOUD_KEY] = {"dtype": "float32", "shape": (num_points, 3), "names": ["points", "xyz"]}
-    if obs_type == "pixels_state":
+    if has_cameras(obs_type):
         for camera in cameras:
             features[f"{OBS_IMAGES}.{camera}"] = {
-                "dtype": "image",
+                "dtype": "video" if use_videos else "image",
                 "shape": (image_size, image_size, 3),
                 "names": ["height", "width", "channels"],
             }
@@ -65,6 +70,7 @@ def generate_demos(
     image_size: int = 96,
     num_points: int | None = None,
     camera_name: str | None = None,
+    use_videos: bool | None = None,
     max_steps: int | None = None,
     steps_after_success: int | None = None,
     max_attempts: int | None = None,
@@ -87,11 +93,16 @@ def generate_demos(
         n_episodes: Number of successful episodes to record.
         root: Directory of the new dataset; must not exist unless `overwrite`.
         seed_start: First seed tried.
-        obs_type: "state", "pixels_state" (adds camera images, stored as PNG frames) or, on Meta-World,
+        obs_type: "state", "pixels_state" (adds camera images), "pixels_agent_pos" (SO-101: the cameras
+            and the joint positions, no `observation.environment_state`) or, on Meta-World,
             "pointcloud_state" (adds `observation.point_cloud`, float32 (num_points, 3)).
         image_size: Side of the camera images.
         num_points: Points per cloud with "pointcloud_state"; default the env config's (512).
-        camera_name: Comma-separated camera names; default the env config's.
+        camera_name: Comma-separated camera names; default the env config's ("front,wrist" for the
+            SO-101's "pixels_agent_pos").
+        use_videos: Store the cameras as videos (AV1, one file per camera, as lerobot-record does) rather
+            than PNG frames; default True for "pixels_agent_pos", the track of what a real arm records,
+            and False for "pixels_state", whose datasets stay as they were.
         max_steps: Steps allowed for the expert to succeed; default the env's horizon.
         steps_after_success: Frames recorded after the first success; default 5 on Meta-World (which
             keeps stepping after a success) and 0 elsewhere.
@@ -131,14 +142,16 @@ def generate_demos(
     env = spec.make_env(**{k: v for k, v in env_cfg.gym_kwargs.items() if k != "task"})
     expert = spec.make_expert()
     cameras = parse_cameras(camera_name)
+    use_videos = obs_type == PIXELS_AGENT_POS if use_videos is None else use_videos
+    features = dataset_features(spec, obs_type, image_size, cameras, getattr(env_cfg, "num_points", 512), use_videos)
     dataset = LeRobotDataset.create(
         repo_id=repo_id or f"local/{task}",
         fps=env_cfg.fps,
-        features=dataset_features(spec, obs_type, image_size, cameras, getattr(env_cfg, "num_points", 512)),
+        features=features,
         root=root,
         robot_type=spec.robot_type,
-        use_videos=False,
-        image_writer_threads=2 if obs_type == "pixels_state" else 0,
+        use_videos=use_videos,
+        image_writer_threads=2 if has_cameras(obs_type) else 0,
     )
 
     kept_seeds: list[int] = []
@@ -182,8 +195,9 @@ def generate_demos(
         "task": task,
         "expert": type(getattr(expert, "policy", expert)).__name__,
         "obs_type": obs_type,
-        "image_size": image_size if obs_type == "pixels_state" else None,
-        "camera_name": camera_name if obs_type == "pixels_state" else None,
+        "image_size": image_size if has_cameras(obs_type) else None,
+        "camera_name": camera_name if has_cameras(obs_type) else None,
+        **({"use_videos": use_videos} if has_cameras(obs_type) else {}),
         **(
             {"point_cloud_cameras": env_cfg.point_cloud_cameras, "num_points": env_cfg.num_points}
             if obs_type == "pointcloud_state"
@@ -212,7 +226,9 @@ def _expert_episode(
     steps_left: int | None = None
     for _ in range(max_steps):
         action = expert(env)
-        frame = {OBS_STATE: observation["agent_pos"], OBS_ENV_STATE: observation["environment_state"], ACTION: action}
+        frame = {OBS_STATE: observation["agent_pos"], ACTION: action}
+        if "environment_state" in observation:
+            frame[OBS_ENV_STATE] = observation["environment_state"]
         for camera, image in observation.get("pixels", {}).items():
             frame[f"{OBS_IMAGES}.{camera}"] = image
         if "point_cloud" in observation:

@@ -24,10 +24,10 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs import close_envs, make_env, make_env_pre_post_processors
 from lerobot.policies import make_policy, make_pre_post_processors
 from lerobot.scripts.lerobot_eval import rollout
-from lerobot.utils.constants import OBS_STATE
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 from lerobot.utils.random_utils import set_seed
 
-from .configs import POINT_CLOUD_KEY, OneStepSimEnvConfig
+from .configs import PIXELS_AGENT_POS, POINT_CLOUD_KEY, OneStepSimEnvConfig
 from .demos import DEMO_INFO_FILE
 from .tasks import get_task
 
@@ -269,8 +269,9 @@ def evaluate_policy(
         task: Benchmark task name (`tasks.TASK_HELP`).
         n_episodes: Number of episodes, one per seed.
         seed_start: First evaluation seed.
-        obs_type: "state", "pixels_state" or "pointcloud_state"; default: from the policy's inputs
-            (cameras: pixels_state, `observation.point_cloud`: pointcloud_state).
+        obs_type: "state", "pixels_state", "pixels_agent_pos" or "pointcloud_state"; default: from the
+            policy's inputs (cameras: pixels_state, or pixels_agent_pos without
+            `observation.environment_state`; `observation.point_cloud`: pointcloud_state).
         num_inference_steps: Override of the policy config's `num_inference_steps` (NFE), e.g. 1 or 10; a
             policy of ONE_PASS_POLICY_TYPES accepts 1 only.
         config_overrides: Policy config fields to set before the policy is built, e.g.
@@ -318,7 +319,10 @@ def evaluate_policy(
     cameras = [key.split(".")[-1] for key in policy_cfg.image_features]
     point_cloud = policy_cfg.input_features.get(POINT_CLOUD_KEY)
     if obs_type is None:
-        obs_type = "pixels_state" if cameras else "pointcloud_state" if point_cloud else "state"
+        if cameras:
+            obs_type = "pixels_state" if OBS_ENV_STATE in policy_cfg.input_features else PIXELS_AGENT_POS
+        else:
+            obs_type = "pointcloud_state" if point_cloud else "state"
     env_kwargs: dict[str, Any] = {"obs_type": obs_type}
     if point_cloud is not None:
         env_kwargs["num_points"] = int(point_cloud.shape[0])
