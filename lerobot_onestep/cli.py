@@ -87,11 +87,14 @@ def _add_bench_parser(subparsers) -> None:
     s.add_argument(
         "--obs-type",
         default="state",
-        choices=["state", "pixels_state", "pointcloud_state"],
-        help="state, pixels_state (adds a camera: the image track) or pointcloud_state (adds a 512-point cloud "
-        "from depth cameras, Meta-World only); default state",
+        choices=["state", "pixels_state", "pixels_agent_pos", "pointcloud_state"],
+        help="state, pixels_state (adds a camera: the image track), pixels_agent_pos (SO-101: front and wrist "
+        "cameras and the joint positions only, no environment state, as a real arm records) or "
+        "pointcloud_state (adds a 512-point cloud from depth cameras, Meta-World only); default state",
     )
-    s.add_argument("--image-size", type=int, default=84, help="camera image side with pixels_state (default 84)")
+    s.add_argument(
+        "--image-size", type=int, default=84, help="camera image side with pixels_state / pixels_agent_pos (default 84)"
+    )
     s.add_argument(
         "--num-points",
         type=int,

@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from .configs import has_cameras
 from .demos import generate_demos, read_demo_info
 from .evaluate import DEFAULT_EVAL_SEED_START, evaluate_policy
 from .methods import observation_flags, resolve_method, short_run_flags
@@ -31,7 +32,7 @@ def prepare_demos(
     """Demonstrations of `task` at `root`, reusing the ones already there if they match."""
     try:
         info = read_demo_info(root)
-        same_images = obs_type != "pixels_state" or info["image_size"] == image_size
+        same_images = not has_cameras(obs_type) or info["image_size"] == image_size
         # Clouds recorded before the point count was written to the demo record had 512 points.
         same_points = obs_type != "pointcloud_state" or info.get("num_points", 512) == num_points
         same_obs = info["obs_type"] == obs_type and same_images and same_points
