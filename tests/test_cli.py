@@ -565,3 +565,53 @@ def test_bench_success_trains_every_method_once_per_training_seed(monkeypatch, t
 def test_bench_success_rejects_bad_seeds():
     with pytest.raises(SystemExit):
         main(["bench", "success", "--seeds", "1,x"])
+
+
+def test_two_stage_method_trains_its_fm_teacher_first_and_points_the_student_at_its_last_checkpoint(
+    monkeypatch, tmp_path
+):
+    import lerobot_onestep.sim.benchmark as benchmark
+
+    calls = []
+
+    def fake_train(data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume, seed):
+        done = run_dir / "checkpoints" / f"{stop_at:06d}" / "pretrained_model"
+        if resume and done.exists():  # as train_policy: a run that has the checkpoint is not trained
+            return done
+        for step in range(save_freq, stop_at + 1, save_freq):
+            (run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model").mkdir(parents=True, exist_ok=True)
+        last = run_dir / "checkpoints" / "last"
+        last.unlink(missing_ok=True)
+        last.symlink_to(done.parent.name)
+        if not resume:
+            command = benchmark.lerobot_train_command(
+                data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq, seed=seed
+            )
+            run_dir.with_name(run_dir.name + ".log").write_text(" ".join(command) + "\n")
+        calls.append((run_dir.name, stop_at, [f for f in flags if "teacher_path" in f]))
+        return done
+
+    def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, episode_length, batch_size,
+                  config_overrides):
+        return {"task": task, "num_inference_steps": num_inference_steps, "n_episodes": episodes, "successes": 1,
+                "success_rate": 0.25, "success_ci95": [0.0, 0.5], "mean_episode_length": 9.0,
+                "median_chunk_latency_ms": 1.0, "per_episode": []}
+
+    monkeypatch.setattr(benchmark, "prepare_demos", lambda task, root, *a: root)
+    monkeypatch.setattr(benchmark, "train_policy", fake_train)
+    monkeypatch.setattr(benchmark, "evaluate_policy", fake_eval)
+    kwargs = {"steps": 20, "episodes": 4, "demos": 2, "size": "bench", "eval_at": [10, 20]}
+    rows = benchmark.run_success_benchmark(["push-v3"], ["onestep_flow_2stage"], tmp_path, **kwargs)
+    teacher = tmp_path / "train" / "push-v3" / "fm" / "checkpoints" / "000020" / "pretrained_model"
+    # The teacher (not evaluated: fm10 is not listed) is trained to the end before the student's first step.
+    assert calls == [("fm", 20, []), ("onestep_flow_2stage", 10, [f"--policy.teacher_path={teacher}"]),
+                     ("onestep_flow_2stage", 20, [f"--policy.teacher_path={teacher}"])]
+    assert [(r["method"], r["step"]) for r in rows] == [("onestep_flow_2stage", 10), ("onestep_flow_2stage", 20)]
+    assert resolve_method("onestep_flow_2stage").teacher == "fm10"
+
+    # Listed beside its teacher, the fm run is evaluated at each step and trained only once.
+    calls.clear()
+    benchmark.run_success_benchmark(["push-v3"], ["fm10", "onestep_flow_2stage"], tmp_path / "both", **kwargs)
+    assert [(name, stop) for name, stop, _ in calls] == [
+        ("fm", 10), ("fm", 20), ("onestep_flow_2stage", 10), ("onestep_flow_2stage", 20)
+    ]

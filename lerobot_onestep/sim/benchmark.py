@@ -23,7 +23,7 @@ from .demos import generate_demos, read_demo_info
 from .evaluate import DEFAULT_EVAL_SEED_START, evaluate_policy
 from .methods import observation_flags, resolve_method, short_run_flags
 from .report import markdown_table, write_report
-from .train import DEFAULT_TRAIN_SEED, last_checkpoint_step, lerobot_train_command, train_policy
+from .train import DEFAULT_TRAIN_SEED, last_checkpoint_step, lerobot_train_command, step_checkpoint, train_policy
 
 
 def prepare_demos(
@@ -284,16 +284,26 @@ def run_success_benchmark(
     for task in tasks:
         data_root = prepare_demos(task, out / "data" / task, demos, obs_type, image_size, num_points)
         runs = {}
+        # A two-stage method's teacher run is trained (to the last step) even when none of its methods is
+        # evaluated; teachers come first so that their checkpoints exist before their students start.
+        teachers = {m.teacher: resolve_method(m.teacher, size) for m in resolved if m.teacher is not None}
+        by_run = {t.run: [t] for t in teachers.values()}
+        by_run.update({run: [m for m in resolved if m.run == run] for run in dict.fromkeys(m.run for m in resolved)})
         for seed in seeds:
-            for run in dict.fromkeys(m.run for m in resolved):
-                run_methods = [m for m in resolved if m.run == run]
+            for run, run_methods in by_run.items():
+                run_dir = out / "train" / task / (run if seed == DEFAULT_TRAIN_SEED else f"{run}-seed{seed}")
+                teacher_run = teachers[run_methods[0].teacher].run if run_methods[0].teacher else None
+                teacher_flags = ()
+                if teacher_run is not None:
+                    teacher_dir = runs[(teacher_run, seed)]["dir"]
+                    teacher_flags = (f"--policy.teacher_path={step_checkpoint(teacher_dir, steps, steps)}",)
                 flags = (
                     *run_methods[0].train_flags,
                     *short_run_flags(run_methods[0], steps),
                     *observation_flags(run_methods[0], obs_type, num_points),
+                    *teacher_flags,
                     *extra_flags,
                 )
-                run_dir = out / "train" / task / (run if seed == DEFAULT_TRAIN_SEED else f"{run}-seed{seed}")
                 # A run stopped before its first checkpoint has nothing to continue from: it starts afresh.
                 continuing = (
                     resume
@@ -301,7 +311,8 @@ def run_success_benchmark(
                     and last_checkpoint_step(run_dir) is not None
                 )
                 runs[(run, seed)] = {
-                    "methods": run_methods, "flags": flags, "dir": run_dir, "continuing": continuing, "seed": seed
+                    "methods": [m for m in run_methods if m in resolved], "flags": flags, "dir": run_dir,
+                    "continuing": continuing, "seed": seed, "teacher": teacher_run,
                 }
         # Budget-major: every run (of every seed) reaches a step of the curve before any run goes on to the
         # next one, so that each budget's comparison is complete as early as possible.
@@ -318,6 +329,16 @@ def run_success_benchmark(
                 if not pending:
                     continue
                 names = ", ".join(m.name for m in pending)
+                teacher = runs[(spec["teacher"], seed)] if spec["teacher"] is not None else None
+                if teacher is not None and (last_checkpoint_step(teacher["dir"]) or 0) < steps:
+                    if not teacher["continuing"]:
+                        _fresh_dir(teacher["dir"])
+                    print(f"[{task}] training the teacher {teacher['dir'].name} to step {steps} ...", flush=True)
+                    train_policy(
+                        data_root, teacher["dir"], teacher["flags"], steps=steps, batch_size=batch_size,
+                        save_freq=save_freq, stop_at=steps, resume=teacher["continuing"], seed=seed,
+                    )
+                    teacher["continuing"] = True
                 if not spec["continuing"]:
                     _fresh_dir(spec["dir"])
                 print(f"[{task}] training {spec['dir'].name} ({names}) to step {step} of {steps} ...", flush=True)

@@ -114,7 +114,9 @@ METHOD_HELP = (
     "onestep_flow (the config's defaults, 1 NFE), onestep_flow_paper (the paper's RCAF target), "
     "onestep_flow_flowmap (model anchor, direct form, query coverage), onestep_flow_distill (the same with an "
     "instantaneous 9-step tail: distills the flow part's 10-step Euler sampler; onestep_flow_distill_qNN puts "
-    "NN% of the consistency part at the query point instead of 25%), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
+    "NN% of the consistency part at the query point instead of 25%), onestep_flow_2stage (two-stage "
+    "distillation: the distillation recipe with the task's finished fm run, trained first for --steps steps, as "
+    "its frozen teacher and initial weights; its steps count the student's only), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
     "consistency target, 1 NFE), +rcaf / +dtfc / +cfm (plain FM plus one switch, 1 NFE), -rcaf / -dtfc / "
     "-cfm (the full objective less one switch, 1 NFE), diffusion_ddimN "
     "(LeRobot diffusion matched to onestep_flow's size, N DDIM steps: the latency baseline), diffusion_win_ddimN / "
@@ -137,6 +139,8 @@ class Method:
     num_inference_steps: int
     # Policy config fields set at evaluation only, e.g. (("noise_scheduler_type", "DDPM"),).
     eval_config: tuple[tuple[str, object], ...] = ()
+    # The method whose run's finished checkpoint is this run's frozen teacher (`--policy.teacher_path`).
+    teacher: str | None = None
 
     @property
     def policy_type(self) -> str | None:
@@ -154,6 +158,7 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
     base, at, nfe_text = name.strip().partition("@")
     unsized: tuple[str, ...] = ()  # flags that stay the same at every size
     eval_config: tuple[tuple[str, object], ...] = ()
+    teacher = None
     if at and not nfe_text.isdigit():
         raise ValueError(f"Method {name!r}: the part after '@' must be a number of inference steps.")
     if base == "onestep_flow":
@@ -170,6 +175,8 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
                 raise ValueError(f"Method {name!r}: the query share _qNN is a percentage in [0, 100]; got {share}.")
             flags = (*(f for f in flags if not f.startswith("--policy.rcaf_query_fraction=")),
                      f"--policy.rcaf_query_fraction={share / 100}")
+    elif base == "onestep_flow_2stage":
+        run, flags, nfe, teacher = base, (*ONESTEP_FLAGS, *DISTILL_RCAF_FLAGS), 1, "fm10"
     elif match := re.fullmatch(r"fm(\d+)", base):
         run, flags, nfe = "fm", (*ONESTEP_FLAGS, *PLAIN_FM_FLAGS), int(match.group(1))
     elif base == "maniflow":
@@ -222,7 +229,8 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
     if base in ("act", "act_default") and nfe != 1:
         raise ValueError(f"Method {name!r}: ACT decodes a chunk in one forward pass; expected 1 NFE, got {nfe}.")
     return Method(
-        name=name.strip(), run=run, train_flags=tuple(flags), num_inference_steps=nfe, eval_config=eval_config
+        name=name.strip(), run=run, train_flags=tuple(flags), num_inference_steps=nfe, eval_config=eval_config,
+        teacher=teacher,
     )
 
 
