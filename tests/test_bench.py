@@ -70,6 +70,21 @@ def test_objective_cost_tiny_gives_positive_times_and_their_ratio(tmp_path):
     assert json.loads(path.read_text())["sizes"]["tiny"]["params"] == entry["params"]
 
 
+def test_objective_cost_times_further_recipes_beside_the_two_objectives():
+    result = run_objective_cost(
+        sizes={"tiny": TINY_MODEL}, batch_size=8, steps=1, warmup=0, verbose=False, recipes=("meanflow",)
+    )
+    entry = result["sizes"]["tiny"]
+    assert set(entry["ms_per_step"]) == {"full", "plain", "meanflow"}
+    assert entry["ratio_over_plain"]["meanflow"] == entry["ms_per_step"]["meanflow"] / entry["ms_per_step"]["plain"]
+    assert entry["ratio_over_plain"]["full"] == entry["ratio_full_over_plain"]
+    # MeanFlow's model velocity v(x, t, 0), then one jvp through the teacher (one more call of its DiTX).
+    assert entry["breakdown_ms"]["meanflow"]["teacher_ditx_calls"] == 2
+    assert entry["flop_ratio_over_plain"]["meanflow"] > 1
+    with pytest.raises(ValueError, match="recipes"):
+        run_objective_cost(sizes={"tiny": TINY_MODEL}, recipes=("bogus",), verbose=False)
+
+
 def test_objective_cost_with_camera_runs():
     result = run_objective_cost(sizes={"tiny": TINY_MODEL}, batch_size=4, steps=1, warmup=0, image=True, verbose=False)
     assert result["features"]["camera"] == "84x84"

@@ -11,7 +11,8 @@ samples (75% flow part, doubled by DTFC's second timestep, + 25% consistency par
 DiTX calls on the 25% consistency part under no_grad (about 0.25 of a student forward+backward over
 the full batch) and one teacher encoder pass; the optimizer and EMA costs are shared.
 
-    python -m lerobot_onestep.bench.objective_cost [--quick] [--image] [--profile] [--json PATH]
+    python -m lerobot_onestep.bench.objective_cost [--quick] [--image] [--profile] [--recipes meanflow,distill]
+        [--json PATH]
 """
 
 from __future__ import annotations
@@ -41,6 +42,16 @@ from . import (
 )
 
 PLAIN_FLOW = {"use_rcaf": False, "use_dtfc": False, "use_cfm": False}
+# Other recipes timed beside the full objective and plain flow matching (`--recipes`): config overrides.
+RECIPES = {
+    # The full objective with MeanFlow's target: one jvp through the teacher instead of RCAF's 3 calls.
+    "meanflow": {"consistency_target": "meanflow"},
+    # The distillation recipe: 1 + 9 instantaneous teacher calls on the consistency part.
+    "distill": {
+        "rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_query_fraction": 0.25, "rcaf_tail": "instantaneous",
+        "recursive_steps": 9,
+    },
+}
 TARGET_RATIO = 2.0
 STATE_DIM, ACTION_DIM, IMAGE_SHAPE = 39, 4, (3, 84, 84)
 DEFAULT_BATCH = 64
@@ -166,6 +177,7 @@ def run_objective_cost(
     profile: bool = False,
     seed: int = 0,
     verbose: bool = True,
+    recipes: tuple[str, ...] = (),
 ) -> dict:
     """Median ms per training step of the full objective and of plain flow matching, per model size.
 
@@ -180,13 +192,19 @@ def run_objective_cost(
         profile: also return a torch.profiler table of one step of each variant.
         seed: seed of the (shared) initial weights and of the batch.
         verbose: print progress and the final table.
+        recipes: names from `RECIPES` timed as further variants in the same alternation (ABC...), each
+            reported as its own ms_per_step entry and in ratio_over_plain / flop_ratio_over_plain.
 
     Returns:
         {"machine", "features", "sizes": {label: {"params", "batch_size", "batch_note", "ms_per_step":
         {"full", "plain"}, "ms_samples", "ratio_full_over_plain", "target_met", "breakdown_ms", "flops_per_step",
-        "flop_ratio_full_over_plain"}},
+        "flop_ratio_full_over_plain", "ratio_over_plain", "flop_ratio_over_plain"}},
         "target": "full/plain <= 2.0", "target_met"}.
     """
+    unknown = [name for name in recipes if name not in RECIPES]
+    if unknown:
+        raise ValueError(f"Unknown recipes {unknown}; expected names from {sorted(RECIPES)}.")
+    variant_switches = {"full": {}, "plain": PLAIN_FLOW, **{name: RECIPES[name] for name in recipes}}
     features = vector_features(STATE_DIM, ACTION_DIM, image_shape=IMAGE_SHAPE if image else None)
     result = {
         "machine": machine_info(),
@@ -208,7 +226,7 @@ def run_objective_cost(
         batch = _per_size(batch_size, label, {}, DEFAULT_BATCH)
 
         policies, optimizers = {}, {}
-        for variant, switches in (("full", {}), ("plain", PLAIN_FLOW)):
+        for variant, switches in variant_switches.items():
             config = make_config(overrides, features, **switches)
             torch.manual_seed(seed)  # identical initial weights for both variants
             policies[variant] = OneStepFlowPolicy(config).train()
@@ -223,9 +241,9 @@ def run_objective_cost(
 
         data = synthetic_batch(config, features, batch, seed)
         batch_note = f"{DEFAULT_BATCH}: one full step took < {PAPER_STEP_BUDGET_S:.0f} s" if auto_batch else "requested"
-        warm_times = {"full": [], "plain": []}
+        warm_times = {variant: [] for variant in policies}
         for i in range(max(n_warmup, 1 if auto_batch else 0)):
-            for variant in ("full", "plain"):
+            for variant in policies:
                 warm_times[variant].append(training_step(policies[variant], optimizers[variant], data))
             if auto_batch and i == 0 and warm_times["full"][-1] >= PAPER_STEP_BUDGET_S:
                 batch = PAPER_FALLBACK_BATCH
@@ -237,9 +255,9 @@ def run_objective_cost(
                 data = synthetic_batch(config, features, batch, seed)
         log(f"[{label}] warm-up s: " + ", ".join(f"{v} {[round(t, 3) for t in ts]}" for v, ts in warm_times.items()))
 
-        samples = {"full": [], "plain": []}
+        samples = {variant: [] for variant in policies}
         for _ in range(n_steps):
-            for variant in ("full", "plain"):  # ABAB...
+            for variant in policies:  # ABAB...
                 samples[variant].append(1e3 * training_step(policies[variant], optimizers[variant], data))
         ms = {variant: median(values) for variant, values in samples.items()}
         ratio = ms["full"] / ms["plain"]
@@ -259,6 +277,8 @@ def run_objective_cost(
             "breakdown_ms": breakdown,
             "flops_per_step": flops,
             "flop_ratio_full_over_plain": flops["full"] / flops["plain"],
+            "ratio_over_plain": {variant: ms[variant] / ms["plain"] for variant in ms},
+            "flop_ratio_over_plain": {variant: flops[variant] / flops["plain"] for variant in flops},
         }
         if profile:
             entry["profile"] = {v: profile_step(policies[v], optimizers[v], data) for v in policies}
@@ -293,6 +313,12 @@ def format_table(result: Mapping) -> str:
         )
         if e["batch_note"] != "requested":
             lines.append(f"{'':7}batch {e['batch_note']}")
+        for variant in e["ms_per_step"]:
+            if variant not in ("full", "plain"):
+                lines.append(
+                    f"{'':7}{variant}: {e['ms_per_step'][variant]:.1f} ms, {e['ratio_over_plain'][variant]:.3f} x plain, "
+                    f"FLOP ratio {e['flop_ratio_over_plain'][variant]:.3f}"
+                )
     lines.append("breakdown of one step (ms):")
     for label, e in result["sizes"].items():
         for variant, b in e["breakdown_ms"].items():
@@ -313,6 +339,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=int, default=None)
     parser.add_argument("--json", default=None, help="Write the result as JSON here.")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice).")
+    parser.add_argument(
+        "--recipes", default="", help=f"comma-separated further variants to time, from {sorted(RECIPES)}."
+    )
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -322,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
     # The verdict is printed; a missed target is a finding to report, not a failed run.
     run_objective_cost(
         sizes=sizes, batch_size=args.batch_size, steps=steps, warmup=warmup, image=args.image, json_path=args.json,
-        profile=args.profile,
+        profile=args.profile, recipes=tuple(name.strip() for name in args.recipes.split(",") if name.strip()),
     )
     return 0
 
