@@ -89,10 +89,13 @@ def test_is_tabular_reads_the_dataset_features(state_dataset_root, image_dataset
     assert not tabular_cache.is_tabular(tmp_path / "missing")
 
 
-@pytest.mark.parametrize(("dataset", "workers"), [("state", 0), ("image", 1)])
-def test_bench_training_runs_use_the_cache_in_process_for_state_only_data(
-    dataset, workers, state_dataset_root, image_dataset, monkeypatch, tmp_path
+@pytest.mark.parametrize(
+    ("dataset", "frame_cache_var", "workers"), [("state", None, 0), ("image", None, 0), ("image", "0", 1)]
+)
+def test_bench_training_runs_use_the_caches_in_process(
+    dataset, frame_cache_var, workers, state_dataset_root, image_dataset, monkeypatch, tmp_path
 ):
+    from lerobot_onestep import frame_cache
     from lerobot_onestep.sim import train
 
     seen = {}
@@ -106,10 +109,15 @@ def test_bench_training_runs_use_the_cache_in_process_for_state_only_data(
 
     monkeypatch.delenv(tabular_cache.ENV_VAR, raising=False)
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    if frame_cache_var is None:
+        monkeypatch.delenv(frame_cache.ENV_VAR, raising=False)
+    else:
+        monkeypatch.setenv(frame_cache.ENV_VAR, frame_cache_var)
     monkeypatch.setattr(train.subprocess, "Popen", fake_popen)
     root = state_dataset_root if dataset == "state" else image_dataset
     with pytest.raises(Stop):
         train.train_policy(root, tmp_path / "run", ["--policy.type=onestep_flow"], steps=10, batch_size=2)
     assert seen["env"][tabular_cache.ENV_VAR] == "1"
+    assert seen["env"][frame_cache.ENV_VAR] == (frame_cache_var or "1")
     assert f"--num_workers={workers}" in seen["command"]
     assert seen["env"]["OMP_NUM_THREADS"] == str(max(1, (os.cpu_count() or 2) - workers))

@@ -10,7 +10,7 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
-from .. import tabular_cache
+from .. import frame_cache, tabular_cache
 from .progress import TrainingProgress
 
 # lerobot-train's own default `--seed`, the training seed of every run unless a benchmark asks for others.
@@ -116,7 +116,8 @@ def train_policy(
 
     `num_workers` defaults to 0 for a dataset without cameras, whose items the tabular cache serves in
     the training process (`lerobot_onestep.tabular_cache`: 0.14 ms an item instead of LeRobot's 5 ms,
-    so a worker process would only add a copy), and to 1 otherwise. Unless OMP_NUM_THREADS is set, torch
+    so a worker process would only add a copy), and for a camera dataset whose decoded frames the frame
+    cache holds (`lerobot_onestep.frame_cache`, docs/so101.md), and to 1 otherwise. Unless OMP_NUM_THREADS is set, torch
     gets the cores the data loader workers leave free: on 2 cores with a worker, one compute thread.
     Loading a batch of 64 LeRobotDataset items through LeRobot takes about as long as a CPU-sized
     training step, and two compute threads on cores shared with a worker (or anything else) slow each
@@ -124,7 +125,9 @@ def train_policy(
     """
     output_dir = Path(output_dir)
     if num_workers is None:
-        cached = os.environ.get(tabular_cache.ENV_VAR, "1") == "1" and tabular_cache.is_tabular(dataset_root)
+        cached = (os.environ.get(tabular_cache.ENV_VAR, "1") == "1" and tabular_cache.is_tabular(dataset_root)) or (
+            os.environ.get(frame_cache.ENV_VAR, "1") == "1" and frame_cache.is_cached(dataset_root)
+        )
         num_workers = 0 if cached else 1
     stop_at = steps if stop_at is None else stop_at
     if not 1 <= stop_at <= steps:
@@ -155,6 +158,8 @@ def train_policy(
     }
     # State-only items from in-memory tensors instead of one `datasets` query per key (same items).
     env.setdefault(tabular_cache.ENV_VAR, "1")
+    # Camera items from decoded frames held in memory instead of a PNG or video decode per step (same items).
+    env.setdefault(frame_cache.ENV_VAR, "1")
     env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 2) - num_workers)))
     # A resumed run appends to the log, whose first line stays the command that started the run.
     with open(log_path, "a" if done is not None else "w") as log:
