@@ -78,7 +78,7 @@ def test_python_construction_raises_the_same_error():
     [
         ("--policy.n_heads=3", "OneStepFlowConfig.n_heads=3 is invalid: expected a positive integer dividing dim_model=32."),
         ("--policy.horizon=-4", "OneStepFlowConfig.horizon=-4 is invalid: expected an integer >= 1."),
-        ("--policy.anchor_ratio=0", "OneStepFlowConfig.anchor_ratio=0 is invalid: expected a number in (0, 1) (the "
+        ("--policy.anchor_ratio=0", "OneStepFlowConfig.anchor_ratio=0.0 is invalid: expected a number in (0, 1) (the "
                                     "RCAF target's gain is 1/anchor_ratio; it diverges as anchor_ratio -> 0)."),
     ],
 )
