@@ -139,6 +139,9 @@ class OneStepFlowConfig(PreTrainedConfig):
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
             variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.
+        meanflow_loss_power: p of MeanFlow's adaptive loss weight 1 / (e + 1e-3)^p on each sample's squared
+            error e (`losses.meanflow_loss`); 1 is MeanFlow's, 0 plain squared error (which diverged on the
+            quick screen: the target is built from the network's own derivative). Ignored by the other targets.
         freq_weight: lambda_freq, the base weight of the DTFC loss. Paper: 0.2.
         freq_warmup_steps: Optimizer steps of DTFC's linear curriculum alpha_curr = min(1, step /
             freq_warmup_steps). The paper warms up for 200 of 1010 epochs (about 20% of training); our
@@ -231,6 +234,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     rcaf_query_fraction: float = 0.0
     teacher_path: str | None = None
     meanflow_velocity: str = "model"
+    meanflow_loss_power: float = 1.0
     freq_weight: float = 0.2
     freq_warmup_steps: int = 20_000
     focal_alpha: float = 2.0
@@ -380,6 +384,7 @@ class OneStepFlowConfig(PreTrainedConfig):
             "a number in [0, 1]",
         )
         check("meanflow_velocity", self.meanflow_velocity in MEANFLOW_VELOCITIES, f"one of {MEANFLOW_VELOCITIES}")
+        check("meanflow_loss_power", is_real(self.meanflow_loss_power) and self.meanflow_loss_power >= 0, "a number >= 0")
         check("cfm_negatives", self.cfm_negatives in CFM_NEGATIVES, f"one of {CFM_NEGATIVES}")
         check(
             "teacher_path",

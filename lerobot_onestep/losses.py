@@ -408,6 +408,27 @@ def meanflow_target(
     return x_t.detach(), v_target.detach()
 
 
+def meanflow_loss(
+    v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None, *, power: float = 1.0, eps: float = 1e-3
+) -> Tensor:
+    """MeanFlow's adaptively weighted regression onto `meanflow_target` (Geng et al. 2025, Sec. 4.3).
+
+    ``mean_b sg(w_b) * e_b`` with ``e_b = masked_mean((v_pred - v_target)^2)`` and
+    ``w_b = 1 / (e_b + eps)^power``: ``power = 0`` is `rcaf_loss`'s plain squared error, ``power = 1``
+    MeanFlow's choice on ImageNet (a gradient ``2 (v_pred - v_target) / (e_b + eps)``, bounded whatever
+    the target's size). The target is built from the network's own derivative, whose size plain squared
+    error would pass on unbounded. Distances are means over elements here (MeanFlow sums them), so
+    ``eps`` is per element. Returns a scalar.
+    """
+    if not power >= 0.0:
+        raise ValueError(f"power must be >= 0, got {power}")
+    if not eps > 0.0:
+        raise ValueError(f"eps must be > 0, got {eps}")
+    _check_action_pair("v_pred", v_pred, "v_target", v_target)
+    error = masked_mean((v_pred - v_target).square(), valid)
+    return (error / (error.detach() + eps) ** power).mean()
+
+
 # ========= DTFC: Dual-Timestep Frequency Consistency ============
 
 

@@ -572,7 +572,10 @@ class OneStepFlowPolicy(PreTrainedPolicy):
 
         if use_consistency:
             v_s = v_all[-(b - n_flow) :]
-            loss_cons = losses.rcaf_loss(v_s, v_target_c, valid=valid[cons])
+            if cfg.consistency_target == "meanflow":
+                loss_cons = losses.meanflow_loss(v_s, v_target_c, valid=valid[cons], power=cfg.meanflow_loss_power)
+            else:
+                loss_cons = losses.rcaf_loss(v_s, v_target_c, valid=valid[cons])
             total = total + loss_cons
             info[f"loss_{cfg.consistency_target}"] = loss_cons.item()
 

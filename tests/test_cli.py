@@ -104,6 +104,31 @@ def test_paper_and_flowmap_recipes_name_their_rcaf_target_and_parse_into_configs
         resolve_method("onestep_flow_distill_q150")
 
 
+def test_meanflow_methods_name_their_target_and_parse_into_configs():
+    from lerobot.configs.policies import PreTrainedConfig
+
+    import lerobot_onestep  # noqa: F401  (registers onestep_flow)
+
+    def config(method):
+        overrides = {}
+        for flag in method.train_flags:
+            key, _, value = flag.removeprefix("--policy.").partition("=")
+            if key.startswith(("meanflow_", "consistency_", "rcaf_")):
+                overrides[key] = float(value) if key in ("rcaf_query_fraction", "meanflow_loss_power") else value
+        return PreTrainedConfig.get_choice_class("onestep_flow")(**overrides)
+
+    meanflow, data = resolve_method("onestep_flow_meanflow", "bench"), resolve_method("onestep_flow_meanflow_data")
+    assert meanflow.run == "onestep_flow_meanflow" and data.run == "onestep_flow_meanflow_data"
+    assert meanflow.num_inference_steps == data.num_inference_steps == 1 and meanflow.policy_type == "onestep_flow"
+    assert "--policy.dim_model=128" in meanflow.train_flags
+    assert (config(meanflow).consistency_target, config(meanflow).meanflow_velocity) == ("meanflow", "model")
+    assert (config(data).consistency_target, config(data).meanflow_velocity) == ("meanflow", "data")
+    assert config(meanflow).rcaf_query_fraction == 0.25 and config(meanflow).meanflow_loss_power == 1.0
+    assert resolve_method("onestep_flow_meanflow@10").num_inference_steps == 10
+    with pytest.raises(ValueError, match="Unknown benchmark method"):
+        resolve_method("onestep_flow_meanflow_teacher")
+
+
 def test_short_runs_scale_the_dtfc_curriculum_and_raise_the_learning_rate():
     flags = short_run_flags(resolve_method("fm1"), 1000)
     assert flags == ("--policy.freq_warmup_steps=200", "--policy.optimizer_lr=0.0002")

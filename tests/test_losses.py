@@ -21,6 +21,7 @@ from lerobot_onestep.losses import (
     flow_matching_loss,
     maniflow_target,
     masked_mean,
+    meanflow_loss,
     meanflow_target,
     rcaf_loss,
     rcaf_target,
@@ -825,3 +826,19 @@ def test_meanflow_target_rejects_bad_shapes_and_unknown_velocity() -> None:
         meanflow_target(lambda x, t, dt: x, x, _randn(2, 4, 2), t, t)
     with pytest.raises(ValueError, match="span must have shape"):
         meanflow_target(lambda x, t, dt: x, x, x, t, t[:1])
+
+
+def test_meanflow_loss_weights_each_sample_by_its_detached_error() -> None:
+    v_pred = _randn(3, 4, 2, seed=44).requires_grad_(True)
+    v_target = _randn(3, 4, 2, seed=45) * torch.tensor([1.0, 10.0, 100.0], dtype=DTYPE)[:, None, None]
+    error = (v_pred - v_target).square().mean(dim=(1, 2))
+    loss = meanflow_loss(v_pred, v_target, power=1.0, eps=1e-3)
+    torch.testing.assert_close(loss, (error / (error.detach() + 1e-3)).mean())
+    # power = 0 is plain squared error, whose gradient grows with the target; with power = 1 it does not.
+    torch.testing.assert_close(meanflow_loss(v_pred, v_target, power=0.0), rcaf_loss(v_pred, v_target))
+    (grad,) = torch.autograd.grad(loss, v_pred)
+    (grad_mse,) = torch.autograd.grad(rcaf_loss(v_pred, v_target), v_pred)
+    per_sample, per_sample_mse = grad.flatten(1).norm(dim=1), grad_mse.flatten(1).norm(dim=1)
+    assert per_sample_mse[2] > 50 * per_sample_mse[0] and per_sample[2] < per_sample[0]
+    with pytest.raises(ValueError, match="power"):
+        meanflow_loss(v_pred, v_target, power=-1.0)

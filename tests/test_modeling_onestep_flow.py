@@ -295,18 +295,18 @@ def test_meanflow_target_trains_the_student_through_a_detached_target(features, 
     policy = make_policy(features, consistency_target="meanflow", meanflow_velocity=velocity, rcaf_query_fraction=1.0)
     randomise_heads(policy)
     calls, targets = [], []
-    original_target, original_loss = losses.meanflow_target, losses.rcaf_loss
+    original_target, original_loss = losses.meanflow_target, losses.meanflow_loss
 
     def spy_target(network, x0, x1, t_start, span, **kwargs):
         calls.append({"t_start": t_start.clone(), "span": span.clone(), **kwargs})
         return original_target(network, x0, x1, t_start, span, **kwargs)
 
-    def spy_loss(v_pred, v_target, valid=None):
-        targets.append(v_target)
-        return original_loss(v_pred, v_target, valid)
+    def spy_loss(v_pred, v_target, valid=None, **kwargs):
+        targets.append((v_target, kwargs))
+        return original_loss(v_pred, v_target, valid, **kwargs)
 
     monkeypatch.setattr(losses, "meanflow_target", spy_target)
-    monkeypatch.setattr(losses, "rcaf_loss", spy_loss)
+    monkeypatch.setattr(losses, "meanflow_loss", spy_loss)
     loss, info = policy.train().forward(make_batch(batch_size=16))
     assert torch.isfinite(loss) and {"loss_meanflow", "meanflow_target_rms"} <= set(info)
     assert "rcaf_xi_max" not in info and "rcaf_target_rms" not in info
@@ -315,8 +315,9 @@ def test_meanflow_target_trains_the_student_through_a_detached_target(features, 
     # rcaf_query_fraction has the same meaning: the whole part at the 1-NFE query (t, dt) = (0, 1).
     assert torch.equal(call["t_start"], torch.zeros_like(call["t_start"]))
     assert torch.equal(call["span"], torch.ones_like(call["span"]))
-    (v_target,) = targets
+    ((v_target, loss_kwargs),) = targets
     assert not v_target.requires_grad and info["meanflow_target_rms"] > 0
+    assert loss_kwargs == {"power": policy.config.meanflow_loss_power}
     loss.backward()
     assert all(p.grad is None for p in policy.ema_model.parameters())
     assert policy.model.ditx.head.weight.grad.abs().sum() > 0

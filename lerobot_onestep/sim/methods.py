@@ -43,6 +43,14 @@ FLOWMAP_RCAF_FLAGS = (
 # The distillation recipe: the flow-map recipe with an instantaneous recursive tail of 9 steps, so the
 # one-step target is 10 Euler steps of the flow part's own velocity field (what fm10 samples).
 DISTILL_RCAF_FLAGS = (*FLOWMAP_RCAF_FLAGS, "--policy.rcaf_tail=instantaneous", "--policy.recursive_steps=9")
+# MeanFlow's target (`losses.meanflow_target`) on the consistency part, with the flow-map recipe's query
+# coverage; the instantaneous velocity and the loss weight are named so that the row keeps its meaning.
+MEANFLOW_FLAGS = (
+    "--policy.consistency_target=meanflow",
+    "--policy.meanflow_velocity=model",
+    "--policy.meanflow_loss_power=1.0",
+    "--policy.rcaf_query_fraction=0.25",
+)
 # All three switches off: plain conditional flow matching over the whole batch (paper Eq. 3).
 PLAIN_FM_FLAGS = ("--policy.use_rcaf=false", "--policy.use_dtfc=false", "--policy.use_cfm=false")
 ABLATION_SWITCHES = {"+rcaf": "use_rcaf", "+dtfc": "use_dtfc", "+cfm": "use_cfm"}
@@ -116,7 +124,9 @@ METHOD_HELP = (
     "instantaneous 9-step tail: distills the flow part's 10-step Euler sampler; onestep_flow_distill_qNN puts "
     "NN% of the consistency part at the query point instead of 25%), onestep_flow_2stage (two-stage "
     "distillation: the distillation recipe with the task's finished fm run, trained first for --steps steps, as "
-    "its frozen teacher and initial weights; its steps count the student's only), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
+    "its frozen teacher and initial weights; its steps count the student's only), onestep_flow_meanflow (MeanFlow's "
+    "average-velocity target, the EMA teacher's instantaneous velocity, query coverage; onestep_flow_meanflow_data "
+    "with the sample's x1 - x0 instead, as MeanFlow and MP1), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
     "consistency target, 1 NFE), +rcaf / +dtfc / +cfm (plain FM plus one switch, 1 NFE), -rcaf / -dtfc / "
     "-cfm (the full objective less one switch, 1 NFE), diffusion_ddimN "
     "(LeRobot diffusion matched to onestep_flow's size, N DDIM steps: the latency baseline), diffusion_win_ddimN / "
@@ -175,6 +185,12 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
                 raise ValueError(f"Method {name!r}: the query share _qNN is a percentage in [0, 100]; got {share}.")
             flags = (*(f for f in flags if not f.startswith("--policy.rcaf_query_fraction=")),
                      f"--policy.rcaf_query_fraction={share / 100}")
+    elif match := re.fullmatch(r"onestep_flow_meanflow(_data)?", base):
+        run, flags, nfe = base, (*ONESTEP_FLAGS, *MEANFLOW_FLAGS), 1
+        if match.group(1):
+            flags = tuple(
+                "--policy.meanflow_velocity=data" if f.startswith("--policy.meanflow_velocity=") else f for f in flags
+            )
     elif base == "onestep_flow_2stage":
         run, flags, nfe, teacher = base, (*ONESTEP_FLAGS, *DISTILL_RCAF_FLAGS), 1, "fm10"
     elif match := re.fullmatch(r"fm(\d+)", base):
