@@ -492,16 +492,14 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                 span = torch.where(at_query, torch.ones_like(span), span)
                 t_s = torch.where(at_query, torch.zeros_like(t_s), t_s)
             if cfg.consistency_target == "meanflow":
-                # The jvp goes through the EMA teacher, not the student under stop-gradient as in MeanFlow:
-                # the target is built from the network's own derivative, and the EMA's lag keeps it from
-                # moving with every step it drives (as in consistency training); the warmed-up EMA tracks the
-                # student closely early on, and at convergence the two are the same fixed point. It is the
-                # EMA's field whatever `teacher` is: the identity constrains the network being trained.
-                def average_velocity(x: Tensor, t: Tensor, dt: Tensor) -> Tensor:
-                    return self.ema_model.velocity(x, t, dt, teacher_cond)
-
+                # The jvp goes through the teacher (the EMA), not the student under stop-gradient as in
+                # MeanFlow: the target is built from the network's own derivative, and the EMA's lag keeps it
+                # from moving with every step it drives (as in consistency training); the warmed-up EMA tracks
+                # the student closely early on, and at convergence the two are the same fixed point. A frozen
+                # `teacher_path` checkpoint must have learnt spans (`teacher.span_queries`); its field is then
+                # the one the identity is taken of.
                 x_s, v_target_c = losses.meanflow_target(
-                    average_velocity, x0_c, x1_c, t_s, span, velocity=cfg.meanflow_velocity
+                    teacher, x0_c, x1_c, t_s, span, velocity=cfg.meanflow_velocity
                 )
                 info["meanflow_target_rms"] = v_target_c.square().mean().sqrt().item()
             elif cfg.consistency_target == "rcaf":
