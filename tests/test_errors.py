@@ -156,7 +156,7 @@ def test_lerobot_train_names_the_frame_with_nan(tmp_path):
                           env={**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"})
     assert proc.returncode != 0
     # (tqdm's progress bar is written after the traceback: the error is the last line that is not it)
-    last = [line for line in proc.stderr.strip().splitlines() if not line.startswith("Training:")][-1]
+    last = [line for line in proc.stderr.splitlines() if line.strip() and "Training:" not in line][-1]
     # lerobot-train's batches carry `index` and `episode_index` but no `frame_index`
     assert last == (f"ValueError: 'action' contains NaN or inf values at dataset index {index} (episode 1). "
                     "Fix or drop those frames in the dataset."), proc.stderr[-3000:]
