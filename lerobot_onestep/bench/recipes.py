@@ -38,6 +38,10 @@ RECIPES: dict[str, dict] = {
         "rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_query_fraction": 0.25, "rcaf_tail": "instantaneous",
         "recursive_steps": 9,
     },
+    # MeanFlow's average-velocity identity, with the sample's x1 - x0 (MeanFlow, MP1) or the EMA teacher's
+    # v(x, t, 0) as the instantaneous velocity, and the flow-map recipe's query coverage.
+    "meanflow_data": {"consistency_target": "meanflow", "meanflow_velocity": "data", "rcaf_query_fraction": 0.25},
+    "meanflow_model": {"consistency_target": "meanflow", "meanflow_velocity": "model", "rcaf_query_fraction": 0.25},
     "flow_matching": {"use_rcaf": False, "use_dtfc": False, "use_cfm": False},
 }
 HORIZON, ACTION_DIM, STATE_DIM = 16, 2, 4
@@ -94,7 +98,7 @@ def run_recipe(overrides: dict, steps: int, n_points: int = 4, seed: int = 0) ->
                 ten = policy.sample_chunk({"observation.state": obs}, num_steps=10)
             policy.train()
             point = {"step": i + 1, "commitment_1nfe": mode_commitment(one, obs), "commitment_10nfe": mode_commitment(ten, obs)}
-            point.update({k: v for k, v in info.items() if k.startswith(("cfm_", "rcaf_"))})
+            point.update({k: v for k, v in info.items() if k.startswith(("cfm_", "rcaf_", "meanflow_", "loss_"))})
             curve.append(point)
             print(point, flush=True)
     return curve
