@@ -282,7 +282,7 @@ def test_the_env_renders_the_frame_the_dataset_stored(pixel_demos):
 
 @pytest.mark.slow
 def test_pixel_track_trains_evaluates_and_lerobot_eval_runs_its_checkpoint(tmp_path):
-    """`bench success --obs-type pixels_agent_pos` on a tiny budget (2 demos at 32 px, 2 steps, a 1-episode
+    """`bench success --obs-type pixels_agent_pos` on a tiny budget (1 demo at 32 px, 2 steps, a 1-episode
     evaluation of 10 steps), then LeRobot's own lerobot-eval on that checkpoint and env type."""
     import json
     import sys
@@ -291,7 +291,7 @@ def test_pixel_track_trains_evaluates_and_lerobot_eval_runs_its_checkpoint(tmp_p
 
     out = tmp_path / "bench"
     args = ["bench", "success", "--tasks", SO101_TASK, "--obs-type", "pixels_agent_pos", "--image-size", "32"]
-    args += ["--methods", "onestep_flow", "--steps", "2", "--episodes", "1", "--demos", "2", "--batch-size", "4"]
+    args += ["--methods", "onestep_flow", "--steps", "2", "--episodes", "1", "--demos", "1", "--batch-size", "4"]
     args += ["--size", "curve", "--episode-length", "10", "--train-arg=--policy.n_obs_steps=1", "--out", str(out)]
     run_cli([lerobot_cli("lerobot-onestep"), *args], cwd=tmp_path)
     (row,) = json.loads((out / "results.json").read_text())["results"]
