@@ -212,7 +212,7 @@ class SO101PickPlaceEnv(gym.Env):
         self._gripper_range = model.actuator(GRIPPER_JOINT).ctrlrange.copy()
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self._elapsed_steps = 0
-        # MuJoCo's default multisampling for the pick_scene's `offsamples`; none for the new obs type.
+        # The scene's multisampling (its offsamples, 8) where it was used before; none for pixels_agent_pos.
         self._image_samples = 0 if obs_type == PIXELS_AGENT_POS else int(model.vis.quality.offsamples)
 
         env_state_dim = ENV_STATE_DIM if has_environment_state(obs_type) else None
