@@ -289,6 +289,13 @@ def test_pixel_track_trains_evaluates_and_lerobot_eval_runs_its_checkpoint(tmp_p
 
     from conftest import lerobot_cli, run_cli
 
+    probe = SO101PickPlaceEnv(obs_type="pixels_agent_pos", image_size=8)
+    try:
+        probe.reset(seed=0)
+    except RuntimeError as err:  # no offscreen OpenGL (EGL/OSMesa) on this machine
+        pytest.skip(f"offscreen rendering unavailable: {err}")
+    finally:
+        probe.close()
     out = tmp_path / "bench"
     args = ["bench", "success", "--tasks", SO101_TASK, "--obs-type", "pixels_agent_pos", "--image-size", "32"]
     args += ["--methods", "onestep_flow", "--steps", "2", "--episodes", "1", "--demos", "1", "--batch-size", "4"]
