@@ -123,6 +123,11 @@ class OneStepFlowConfig(PreTrainedConfig):
             v(x, t, dt/N) (the paper); "instantaneous", its v(x, t, 0). With the model anchor and the
             direct form the target is then N + 1 Euler steps of the flow part's own velocity: the
             one-step student distills the flow part's multi-step sampler.
+        consistency_warmup_steps: Optimizer steps over which the consistency part's target moves linearly from
+            the sample's OT velocity x1 - x0 (at the query (0, 1): the conditional mean chunk, what 1-NFE flow
+            matching learns) to the teacher's target (RCAF, ManiFlow or MeanFlow); 0 (the paper): the
+            teacher's target from the first step. Not in the paper: a young teacher's target is noise that
+            the network shared with the flow part also fits.
         rcaf_anchor_warmup_steps: Optimizer steps over which a "scheduled" anchor's model share grows
             linearly from 0 to 1; 0 means the model velocity from the first step. Ignored by the others.
         rcaf_query_fraction: Share of the consistency part drawn exactly at (t_s, dt) = (0, 1), the only
@@ -231,6 +236,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     rcaf_form: str = "residual"
     rcaf_tail: str = "span"
     rcaf_anchor_warmup_steps: int = 0
+    consistency_warmup_steps: int = 0
     rcaf_query_fraction: float = 0.0
     teacher_path: str | None = None
     meanflow_velocity: str = "model"
@@ -373,6 +379,11 @@ class OneStepFlowConfig(PreTrainedConfig):
         check("rcaf_anchor", self.rcaf_anchor in RCAF_ANCHORS, f"one of {RCAF_ANCHORS}")
         check("rcaf_form", self.rcaf_form in RCAF_FORMS, f"one of {RCAF_FORMS}")
         check("rcaf_tail", self.rcaf_tail in RCAF_TAILS, f"one of {RCAF_TAILS}")
+        check(
+            "consistency_warmup_steps",
+            is_int(self.consistency_warmup_steps) and self.consistency_warmup_steps >= 0,
+            "an integer >= 0",
+        )
         check(
             "rcaf_anchor_warmup_steps",
             is_int(self.rcaf_anchor_warmup_steps) and self.rcaf_anchor_warmup_steps >= 0,

@@ -239,6 +239,12 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             return 1.0
         return min(1.0, int(self.optimizer_step.item()) / self.config.rcaf_anchor_warmup_steps)
 
+    def consistency_target_weight(self) -> float:
+        """The teacher target's share of the consistency target: min(1, step / consistency_warmup_steps)."""
+        if self.config.consistency_warmup_steps == 0:
+            return 1.0
+        return min(1.0, int(self.optimizer_step.item()) / self.config.consistency_warmup_steps)
+
     def curriculum_alpha(self) -> float:
         """DTFC curriculum alpha_curr = min(1, step / freq_warmup_steps) in optimizer steps."""
         if self.config.freq_warmup_steps == 0:
@@ -535,6 +541,12 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                 t_s = grid[torch.randint(len(grid), (n_cons,), generator=gen, device=device)]
                 span = torch.rand(n_cons, generator=gen, device=device)
                 x_s, v_target_c = losses.maniflow_target(teacher, x0_c, x1_c, t_s, span)
+            if cfg.consistency_warmup_steps:
+                # Warm-up: a young teacher's target is noise that the shared network also fits; start from the
+                # sample's OT velocity (what 1-NFE flow matching learns) and hand over to the teacher.
+                target_weight = self.consistency_target_weight()
+                v_target_c = torch.lerp(x1_c - x0_c, v_target_c, target_weight)
+                info["consistency_target_weight"] = target_weight
             inputs_x.append(x_s), inputs_t.append(t_s), inputs_dt.append(span), inputs_cond.append(cond[cons])
 
         # 5. All student calls (t_a, t_b, t_s) as one batched DiTX call.

@@ -608,3 +608,32 @@ def test_shared_noise_cfm_engages_its_hinge(features):
     policy = make_policy(features, cfm_negatives="shared_noise", cfm_margin=10.0)
     _, info = policy.forward(make_batch(batch_size=16))
     assert info["cfm_hinge_active_frac"] == 1.0
+
+
+def test_consistency_warmup_moves_the_target_from_the_ot_velocity_to_the_teachers(state_features, monkeypatch):
+    policy = make_policy(state_features, consistency_warmup_steps=100).train()
+    randomise_heads(policy)
+    captured = []
+    real = losses.rcaf_loss
+    monkeypatch.setattr(losses, "rcaf_loss", lambda v_pred, v_target, valid=None: captured.append(v_target) or real(v_pred, v_target, valid))
+    batch = make_batch(with_image=False)
+    weights = iter([0.0, 1.0, 0.25])
+    monkeypatch.setattr(policy, "consistency_target_weight", lambda: next(weights))
+    for _ in range(3):
+        _, info = policy.forward(batch)  # the same step: the same noise, spans and teacher target
+    data, teacher, mixed = captured
+    assert not torch.allclose(data, teacher)
+    torch.testing.assert_close(mixed, 0.75 * data + 0.25 * teacher)
+    assert info["consistency_target_weight"] == 0.25
+    # At weight 0 the target is the sample's own OT velocity x1 - x0 (the batch's consistency part; the
+    # step's noise is the first draw of its training generator).
+    x1 = batch["action"]
+    x0 = torch.randn(x1.shape, generator=policy.training_generator(torch.device("cpu")))
+    n_flow = round(8 * policy.config.flow_batch_ratio)
+    torch.testing.assert_close(data, (x1 - x0)[n_flow:])
+    # The schedule itself: linear over consistency_warmup_steps optimizer steps, then 1.
+    monkeypatch.undo()
+    for step, expected in ((0, 0.0), (25, 0.25), (100, 1.0), (400, 1.0)):
+        policy.optimizer_step.fill_(step)
+        assert policy.consistency_target_weight() == expected
+    assert make_policy(state_features).consistency_target_weight() == 1.0  # off by default (the paper)
