@@ -152,3 +152,15 @@ def test_several_training_seeds_give_mean_spread_and_each_seed(tmp_path, saved_f
     assert mean == pytest.approx(0.8)
     segment = bars["fm10"].lines[2][0].get_segments()[0]  # the bar spans the lowest to the highest seed
     assert [y for _, y in segment] == pytest.approx([0.6, 1.0])
+
+
+def test_report_labels_keep_runs_of_one_method_with_other_flags_apart(tmp_path, capsys):
+    from lerobot_onestep.sim.report import main
+
+    for name, success in (("slow", 0.4), ("fast", 0.9)):
+        (tmp_path / f"{name}.json").write_text(json.dumps({"results": [{**row(1, success, 3.0), "method": "fm1", "step": 1000}]}))
+    main([f"{tmp_path / 'slow.json'}=lr 2e-4 cosine", f"{tmp_path / 'fast.json'}=lr 1e-3 wsd"])
+    out = capsys.readouterr().out
+    assert "| fm1 (lr 2e-4 cosine) | 1 | 0.40 [0.30, 0.45] |" in out
+    assert "| fm1 (lr 1e-3 wsd) | 1 | 0.90 [0.80, 0.95] |" in out
+    assert "seeds" not in out  # not merged into one method's seeds

@@ -339,6 +339,14 @@ def route_share_table(rows: Sequence[dict[str, Any]], task: str) -> str:
     return "\n".join(lines)
 
 
+def labelled_rows(result: str) -> list[dict[str, Any]]:
+    """The rows of a results file named `PATH` or `PATH=LABEL`; with a label, each method is renamed
+    "method (LABEL)"."""
+    path, sep, label = result.partition("=")
+    rows = json.loads(Path(path).read_text())["results"]
+    return [{**r, "method": f"{r['method']} ({label})"} for r in rows] if sep else rows
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """`python -m lerobot_onestep.sim.report RESULTS.json [...] [--figure PNG]`: the learning-curve tables
     of `bench success --eval-at` results (one table per task, rows of all files together; multimodal tasks
@@ -346,11 +354,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     import argparse
 
     parser = argparse.ArgumentParser(description=main.__doc__)
-    parser.add_argument("results", nargs="+", help="results.json files written by `bench success`")
+    parser.add_argument(
+        "results",
+        nargs="+",
+        help="results.json files written by `bench success`; PATH=LABEL appends ' (LABEL)' to the method names of "
+        "that file's rows, so that runs of one method with other flags (a learning rate, say) get rows of their own",
+    )
     parser.add_argument("--figure", help="draw the learning curves of all rows here")
     parser.add_argument("--title", default="Learning curves")
     args = parser.parse_args(argv)
-    rows = [r for path in args.results for r in json.loads(Path(path).read_text())["results"]]
+    rows = [r for result in args.results for r in labelled_rows(result)]
     for task in dict.fromkeys(r["task"] for r in rows):
         n = {r["n_episodes"] for r in rows if r["task"] == task}
         print(f"**{task}** ({'/'.join(map(str, sorted(n)))} episodes)\n\n{learning_curve_table(rows, task)}\n")
