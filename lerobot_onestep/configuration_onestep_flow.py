@@ -27,7 +27,9 @@ SCHEDULER_TYPES = ("cosine", "wsd")
 class OneStepFlowConfig(PreTrainedConfig):
     """Configuration for `OneStepFlowPolicy`, a DiTX flow policy that acts with one network call.
 
-    Defaults are the paper's (appendix, "Detailed hyperparameters", RoboTwin column). They describe a
+    Defaults are the paper's (appendix, "Detailed hyperparameters", RoboTwin column) except the
+    learning-rate schedule, "wsd" instead of a cosine decay (see `scheduler_type`: a measured departure;
+    `--policy.scheduler_type=cosine` restores the paper's). They describe a
     DiTX of about 180M parameters (plus 11M per ResNet-18) that takes tens of seconds a training step
     on a CPU at batch 64; for CPU work use the named preset `OneStepFlowConfig.cpu_preset()` or the
     flags `--policy.n_layers=4 --policy.dim_model=256 --policy.n_heads=4`.
@@ -163,11 +165,17 @@ class OneStepFlowConfig(PreTrainedConfig):
         optimizer_eps: AdamW epsilon.
         optimizer_weight_decay: AdamW weight decay.
         optimizer_grad_clip_norm: Gradient clipping norm applied by lerobot-train.
-        scheduler_type: Learning-rate schedule: "cosine", LeRobot's cosine decay with warm-up over
-            `scheduler_decay_steps` (the paper's kind; a shorter run gets the whole decay compressed into
-            it, so a 1,000-step run spends most of its steps far below the peak), or "wsd", warm-up,
-            stable at `optimizer_lr`, then a cosine decay to `scheduler_decay_lr` over the last
-            `scheduler_decay_fraction` of the run, whatever its length (`lerobot_onestep.schedule`).
+        scheduler_type: Learning-rate schedule: "wsd" (default), warm-up, stable at `optimizer_lr`, then a
+            cosine decay to `scheduler_decay_lr` over the last `scheduler_decay_fraction` of the run,
+            whatever its length (`lerobot_onestep.schedule`); or "cosine", LeRobot's cosine decay with
+            warm-up over `scheduler_decay_steps`, the paper's kind, which compresses the whole decay into
+            a shorter run (a 1,000-step run is below half its peak from step 500 on). Departure from the
+            paper, measured on push-v3 at 1,000 steps (bench size, 30 demos, 50 episodes): plain flow
+            matching at 1 NFE 0.38 with the cosine at 2e-4, 0.76 at a constant 2e-4, 0.96 with "wsd" at
+            1e-3 (docs/benchmarks.md, "Learning-rate schedule"). A 100k-step run is at its peak for 90%
+            of it either way. The peak itself depends on the model and the run: `optimizer_lr`'s 5e-5 is
+            the paper's for its 180M-parameter DiTX; small models in short runs want far more (the
+            benchmark's bench size: 2e-4 to 1e-3).
         scheduler_warmup_steps: Linear learning-rate warm-up steps ("cosine": scaled down for shorter
             runs; "wsd": at most 5% of the run).
         scheduler_decay_steps: Length of the cosine decay (scaled down for shorter runs); "cosine" only.
@@ -258,7 +266,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     scheduler_warmup_steps: int = 500
     scheduler_decay_steps: int = 100_000
     scheduler_decay_lr: float = 5e-6
-    scheduler_type: str = "cosine"
+    scheduler_type: str = "wsd"
     scheduler_decay_fraction: float = 0.1
 
     # LeRobot's default (True) makes lerobot-train fail without a repo id.

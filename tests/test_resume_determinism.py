@@ -12,8 +12,9 @@ from conftest import lerobot_cli, run_cli
 
 pytestmark = pytest.mark.slow
 
-# A constant learning rate after step 0 (decay over 1 step), so the 2-step and the 4-step run share
-# one schedule: LeRobot rescales the cosine schedule to each run's --steps.
+# No warm-up, and the default "wsd" schedule has no decay step in runs this short (a tenth of 2 or 4
+# steps rounds to 0), so the 2-step and the 4-step run share one constant learning rate; resuming
+# rebuilds the plugin's registered scheduler from the saved train_config.json.
 COMMON = [
     "--policy.type=onestep_flow",
     "--dataset.repo_id=local/onestep_test",

@@ -40,7 +40,8 @@ def test_wsd_without_decay_is_constant_after_the_warm_up():
 
 
 def test_config_picks_the_schedule_and_a_short_cosine_run_decays_early():
-    cosine = OneStepFlowConfig(optimizer_lr=2e-4).get_scheduler_preset()
+    assert OneStepFlowConfig().scheduler_type == "wsd"  # the measured default (the paper: a cosine decay)
+    cosine = OneStepFlowConfig(optimizer_lr=2e-4, scheduler_type="cosine").get_scheduler_preset()
     wsd = OneStepFlowConfig(optimizer_lr=2e-4, scheduler_type="wsd", scheduler_decay_fraction=0.2).get_scheduler_preset()
     assert cosine.type == "cosine_decay_with_warmup" and wsd.type == "onestep_warmup_stable_decay"
     assert (wsd.peak_lr, wsd.decay_lr, wsd.decay_fraction) == (2e-4, 5e-6, 0.2)
@@ -59,3 +60,10 @@ def test_invalid_schedule_fields_are_named(field, value):
 def test_wsd_scheduler_config_rejects_a_bad_fraction():
     with pytest.raises(ValueError, match="decay_fraction"):
         WarmupStableDecaySchedulerConfig(decay_fraction=-0.1)
+
+
+def test_the_papers_benchmark_recipe_keeps_its_cosine_schedule():
+    from lerobot_onestep.sim.methods import resolve_method
+
+    assert "--policy.scheduler_type=cosine" in resolve_method("onestep_flow_paper", "bench").train_flags
+    assert not any("scheduler_type" in f for f in resolve_method("onestep_flow", "bench").train_flags)

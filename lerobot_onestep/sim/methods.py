@@ -26,11 +26,13 @@ SIZES = {
     "curve": (("--policy.n_layers=2", "--policy.dim_model=64", "--policy.n_heads=4"), "[20,40,80]"),
 }
 ONESTEP_FLAGS = ("--policy.type=onestep_flow", *CPU_MODEL_FLAGS)
-# The paper's RCAF target, named explicitly so that the row keeps its meaning whatever the defaults.
+# The paper's RCAF target and its cosine learning-rate schedule, named explicitly so that the row keeps its
+# meaning whatever the defaults.
 PAPER_RCAF_FLAGS = (
     "--policy.rcaf_anchor=data",
     "--policy.rcaf_form=residual",
     "--policy.rcaf_query_fraction=0.0",
+    "--policy.scheduler_type=cosine",
 )
 # The flow-map recipe (docs/method.md, "Where we depart from the paper"): the anchor step along the
 # teacher's own instantaneous velocity, the unit-gain direct form, and a quarter of the consistency part
