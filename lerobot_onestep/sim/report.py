@@ -96,7 +96,7 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     when they come from several training seeds)."""
     multimodal = any("mode_commitment" in r for r in rows)
     with_step = len({r.get("step") for r in rows}) > 1
-    with_seed = len({r.get("seed") for r in rows}) > 1
+    with_seed = len({r.get("seed") for r in rows} - {None}) > 1  # rows without one: the default seed
     columns = [*TABLE_COLUMNS[:2], *(["step"] if with_step else []), *(["seed"] if with_seed else []), *TABLE_COLUMNS[2:]]
     header = [*columns, *(MULTIMODAL_COLUMNS if multimodal else ())]
     cells = [header, *(table_row(r, multimodal, with_step, with_seed) for r in rows)]
@@ -316,7 +316,7 @@ def route_share_table(rows: Sequence[dict[str, Any]], task: str) -> str:
         return ""
     order = {method: i for i, method in enumerate(dict.fromkeys(r["method"] for r in scored))}
     scored.sort(key=lambda r: (order[r["method"]], r.get("step") or 0, r.get("seed") or 0))  # a method's steps together
-    with_seed = len({r.get("seed") for r in scored}) > 1
+    with_seed = len({r.get("seed") for r in scored} - {None}) > 1
     demos = next((r["demo_route_counts"] for r in scored if "demo_route_counts" in r), None)
     labels = list(dict.fromkeys([*(demos or {}), *(k for r in scored for k in r["route_counts"] if k != "blend")]))
     labels.append("blend")
