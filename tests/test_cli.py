@@ -83,6 +83,8 @@ def test_paper_and_flowmap_recipes_name_their_rcaf_target_and_parse_into_configs
             key, _, value = flag.removeprefix("--policy.").partition("=")
             if key.startswith("rcaf_"):
                 overrides[key] = float(value) if key == "rcaf_query_fraction" else value
+            elif key == "consistency_warmup_steps":
+                overrides[key] = int(value)
         return PreTrainedConfig.get_choice_class("onestep_flow")(**overrides)
 
     assert (config(paper).rcaf_anchor, config(paper).rcaf_form, config(paper).rcaf_query_fraction) == (
@@ -102,6 +104,11 @@ def test_paper_and_flowmap_recipes_name_their_rcaf_target_and_parse_into_configs
     assert config(all_at_query).rcaf_query_fraction == 1.0 and config(distill).rcaf_query_fraction == 0.25
     with pytest.raises(ValueError, match="percentage"):
         resolve_method("onestep_flow_distill_q150")
+    warm = resolve_method("onestep_flow_distill_w500", "curve")
+    assert warm.run == "onestep_flow_distill_w500" and config(warm).consistency_warmup_steps == 500
+    assert config(distill).consistency_warmup_steps == 0
+    both = config(resolve_method("onestep_flow_distill_q50_w200", "curve"))
+    assert (both.rcaf_query_fraction, both.consistency_warmup_steps) == (0.5, 200)
 
 
 def test_meanflow_methods_name_their_target_and_parse_into_configs():
