@@ -66,6 +66,23 @@ def _check_valid(valid: Tensor | None, values: Tensor) -> None:
         )
 
 
+def _check_spans(x0: Tensor, x1: Tensor, t_start: Tensor, span: Tensor, *, allow_zero_span: bool) -> None:
+    """Raise ValueError unless x0, x1 are matching (B, H, D) chunks and [t_start, t_start + span] lies in
+    [0, 1] with span > 0 (or >= 0 with `allow_zero_span`), elementwise."""
+    _check_action_pair("x0", x0, "x1", x1)
+    _check_times("t_start", t_start, x0.shape[0])
+    _check_times("span", span, x0.shape[0])
+    if bool((span < 0).any()) or (not allow_zero_span and bool((span == 0).any())):
+        bound = ">= 0" if allow_zero_span else "> 0"
+        raise ValueError(f"span must be {bound} elementwise, got min {span.min().item()}")
+    if bool((t_start < 0).any()):
+        raise ValueError(f"t_start must be >= 0 elementwise, got min {t_start.min().item()}")
+    if bool((t_start + span > 1.0 + _TIME_TOLERANCE).any()):
+        raise ValueError(
+            f"t_start + span must be <= 1 elementwise, got max {(t_start + span).max().item()}"
+        )
+
+
 def _apply_valid(values: Tensor, valid: Tensor | None) -> Tensor:
     """Zero the padded horizon steps of a (B, H, D) tensor (no-op when ``valid`` is None)."""
     if valid is None:
@@ -259,17 +276,7 @@ def rcaf_target(
         raise ValueError(f"tail must be one of {RCAF_TAILS}, got {tail!r}")
     if not 0.0 <= anchor_weight <= 1.0:
         raise ValueError(f"anchor_weight must be in [0, 1], got {anchor_weight}")
-    _check_action_pair("x0", x0, "x1", x1)
-    _check_times("t_start", t_start, x0.shape[0])
-    _check_times("span", span, x0.shape[0])
-    if bool((span <= 0).any()):
-        raise ValueError(f"span must be > 0 elementwise, got min {span.min().item()}")
-    if bool((t_start < 0).any()):
-        raise ValueError(f"t_start must be >= 0 elementwise, got min {t_start.min().item()}")
-    if bool((t_start + span > 1.0 + _TIME_TOLERANCE).any()):
-        raise ValueError(
-            f"t_start + span must be <= 1 elementwise, got max {(t_start + span).max().item()}"
-        )
+    _check_spans(x0, x1, t_start, span, allow_zero_span=False)
 
     with torch.no_grad():
         t_s = _per_sample(t_start, x0)
@@ -385,17 +392,7 @@ def meanflow_target(
     """
     if velocity not in MEANFLOW_VELOCITIES:
         raise ValueError(f"velocity must be one of {MEANFLOW_VELOCITIES}, got {velocity!r}")
-    _check_action_pair("x0", x0, "x1", x1)
-    _check_times("t_start", t_start, x0.shape[0])
-    _check_times("span", span, x0.shape[0])
-    if bool((span < 0).any()):
-        raise ValueError(f"span must be >= 0 elementwise, got min {span.min().item()}")
-    if bool((t_start < 0).any()):
-        raise ValueError(f"t_start must be >= 0 elementwise, got min {t_start.min().item()}")
-    if bool((t_start + span > 1.0 + _TIME_TOLERANCE).any()):
-        raise ValueError(
-            f"t_start + span must be <= 1 elementwise, got max {(t_start + span).max().item()}"
-        )
+    _check_spans(x0, x1, t_start, span, allow_zero_span=True)
 
     with torch.no_grad():
         t_b = _per_sample(t_start, x0)

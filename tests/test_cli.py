@@ -475,25 +475,46 @@ def test_resumed_benchmark_reuses_finished_runs_and_evaluations(monkeypatch, tmp
     assert calls["train"] == [("fm", 6, False)]
 
 
+def write_fake_run(benchmark, data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume, seed):
+    """What lerobot-train leaves for a benchmark run stopped at `stop_at`: a checkpoint every `save_freq`
+    steps, `checkpoints/last` on the newest, and the log headed by the command line (for `_same_run`)."""
+    checkpoint = run_dir / "checkpoints" / f"{stop_at:06d}" / "pretrained_model"
+    for step in range(save_freq, stop_at + 1, save_freq):
+        (run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model").mkdir(parents=True, exist_ok=True)
+    last = run_dir / "checkpoints" / "last"
+    last.unlink(missing_ok=True)
+    last.symlink_to(checkpoint.parent.name)
+    if not resume:
+        command = benchmark.lerobot_train_command(
+            data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq, seed=seed
+        )
+        run_dir.with_name(run_dir.name + ".log").write_text(" ".join(command) + "\n")
+    return checkpoint
+
+
+
+def fake_evaluation(task, episodes, num_inference_steps):
+    """An `evaluate_policy` summary of one success in `episodes` episodes."""
+    return {"task": task, "num_inference_steps": num_inference_steps, "n_episodes": episodes, "successes": 1,
+            "success_rate": 1 / episodes, "success_ci95": [0.0, 0.5], "mean_episode_length": 9.0,
+            "median_chunk_latency_ms": 1.0, "per_episode": []}
+
+
+def fake_benchmark(monkeypatch, benchmark, fake_train, fake_eval):
+    """`run_success_benchmark` with its demos, lerobot-train and evaluation replaced."""
+    monkeypatch.setattr(benchmark, "prepare_demos", lambda task, root, *a: root)
+    monkeypatch.setattr(benchmark, "train_policy", fake_train)
+    monkeypatch.setattr(benchmark, "evaluate_policy", fake_eval)
+
 def test_learning_curve_trains_one_run_and_evaluates_each_checkpoint(monkeypatch, tmp_path):
     import lerobot_onestep.sim.benchmark as benchmark
 
     calls = {"train": [], "eval": []}
 
-    def fake_train(data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume, seed):
-        assert (steps, save_freq) == (30, 10)
-        checkpoint = run_dir / "checkpoints" / f"{stop_at:06d}" / "pretrained_model"
-        checkpoint.mkdir(parents=True, exist_ok=True)
-        last = run_dir / "checkpoints" / "last"
-        last.unlink(missing_ok=True)
-        last.symlink_to(checkpoint.parent.name)
-        if not resume:
-            command = benchmark.lerobot_train_command(
-                data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq, seed=seed
-            )
-            run_dir.with_name(run_dir.name + ".log").write_text(" ".join(command) + "\n")
-        calls["train"].append((run_dir.name, stop_at, resume))
-        return checkpoint
+    def fake_train(data_root, run_dir, flags, **kwargs):
+        assert (kwargs["steps"], kwargs["save_freq"]) == (30, 10)
+        calls["train"].append((run_dir.name, kwargs["stop_at"], kwargs["resume"]))
+        return write_fake_run(benchmark, data_root, run_dir, flags, **kwargs)
 
     def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, episode_length, batch_size,
                   config_overrides):
@@ -548,30 +569,15 @@ def test_bench_success_trains_every_method_once_per_training_seed(monkeypatch, t
 
     calls = {"train": [], "eval": []}
 
-    def fake_train(data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume, seed):
-        checkpoint = run_dir / "checkpoints" / f"{stop_at:06d}" / "pretrained_model"
-        checkpoint.mkdir(parents=True, exist_ok=True)
-        last = run_dir / "checkpoints" / "last"
-        last.unlink(missing_ok=True)
-        last.symlink_to(checkpoint.parent.name)
-        if not resume:
-            command = benchmark.lerobot_train_command(
-                data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq, seed=seed
-            )
-            run_dir.with_name(run_dir.name + ".log").write_text(" ".join(command) + "\n")
-        calls["train"].append((run_dir.name, stop_at, resume, seed))
-        return checkpoint
+    def fake_train(data_root, run_dir, flags, **kwargs):
+        calls["train"].append((run_dir.name, kwargs["stop_at"], kwargs["resume"], kwargs["seed"]))
+        return write_fake_run(benchmark, data_root, run_dir, flags, **kwargs)
 
-    def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, episode_length, batch_size,
-                  config_overrides):
+    def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, **_):
         calls["eval"].append((checkpoint.parents[2].name, int(checkpoint.parent.name), seed_start))
-        return {"task": task, "num_inference_steps": num_inference_steps, "n_episodes": episodes, "successes": 1,
-                "success_rate": 0.25, "success_ci95": [0.0, 0.5], "mean_episode_length": 9.0,
-                "median_chunk_latency_ms": 1.0, "per_episode": []}
+        return fake_evaluation(task, episodes, num_inference_steps)
 
-    monkeypatch.setattr(benchmark, "prepare_demos", lambda task, root, *a: root)
-    monkeypatch.setattr(benchmark, "train_policy", fake_train)
-    monkeypatch.setattr(benchmark, "evaluate_policy", fake_eval)
+    fake_benchmark(monkeypatch, benchmark, fake_train, fake_eval)
     kwargs = {"steps": 20, "episodes": 4, "demos": 2, "size": "bench", "eval_at": [10, 20], "seeds": [1000, 7]}
     rows = benchmark.run_success_benchmark(["push-v3"], ["fm1"], tmp_path, **kwargs)
     # Budget-major over seeds too; the default seed keeps the plain run name, so older results resume.
@@ -606,32 +612,17 @@ def test_two_stage_method_trains_its_fm_teacher_first_and_points_the_student_at_
 
     calls = []
 
-    def fake_train(data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume, seed):
-        done = run_dir / "checkpoints" / f"{stop_at:06d}" / "pretrained_model"
-        if resume and done.exists():  # as train_policy: a run that has the checkpoint is not trained
+    def fake_train(data_root, run_dir, flags, **kwargs):
+        done = run_dir / "checkpoints" / f"{kwargs['stop_at']:06d}" / "pretrained_model"
+        if kwargs["resume"] and done.exists():  # as train_policy: a run that has the checkpoint is not trained
             return done
-        for step in range(save_freq, stop_at + 1, save_freq):
-            (run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model").mkdir(parents=True, exist_ok=True)
-        last = run_dir / "checkpoints" / "last"
-        last.unlink(missing_ok=True)
-        last.symlink_to(done.parent.name)
-        if not resume:
-            command = benchmark.lerobot_train_command(
-                data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq, seed=seed
-            )
-            run_dir.with_name(run_dir.name + ".log").write_text(" ".join(command) + "\n")
-        calls.append((run_dir.name, stop_at, [f for f in flags if "teacher_path" in f]))
-        return done
+        calls.append((run_dir.name, kwargs["stop_at"], [f for f in flags if "teacher_path" in f]))
+        return write_fake_run(benchmark, data_root, run_dir, flags, **kwargs)
 
-    def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, episode_length, batch_size,
-                  config_overrides):
-        return {"task": task, "num_inference_steps": num_inference_steps, "n_episodes": episodes, "successes": 1,
-                "success_rate": 0.25, "success_ci95": [0.0, 0.5], "mean_episode_length": 9.0,
-                "median_chunk_latency_ms": 1.0, "per_episode": []}
+    def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, **_):
+        return fake_evaluation(task, episodes, num_inference_steps)
 
-    monkeypatch.setattr(benchmark, "prepare_demos", lambda task, root, *a: root)
-    monkeypatch.setattr(benchmark, "train_policy", fake_train)
-    monkeypatch.setattr(benchmark, "evaluate_policy", fake_eval)
+    fake_benchmark(monkeypatch, benchmark, fake_train, fake_eval)
     kwargs = {"steps": 20, "episodes": 4, "demos": 2, "size": "bench", "eval_at": [10, 20]}
     rows = benchmark.run_success_benchmark(["push-v3"], ["onestep_flow_2stage"], tmp_path, **kwargs)
     teacher = tmp_path / "train" / "push-v3" / "fm" / "checkpoints" / "000020" / "pretrained_model"
