@@ -142,7 +142,6 @@ class OneStepFlowConfig(PreTrainedConfig):
             teacher needs a target that queries it at dt = 0 only, the distillation recipe (`rcaf_anchor=model`,
             `rcaf_form=direct`, `rcaf_tail=instantaneous`). Read only by training: a saved student does not
             need the teacher to act. None: one-stage training with the EMA teacher.
-            The MeanFlow target samples its spans and starts the same way.
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
             variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.

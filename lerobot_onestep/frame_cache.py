@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .tabular_cache import TabularColumns, cached_get_item
+from .tabular_cache import TabularColumns, cached_get_item, wrap_get_item
 
 ENV_VAR = "LEROBOT_ONESTEP_FRAME_CACHE"
 MAX_MB_ENV_VAR = "LEROBOT_ONESTEP_FRAME_CACHE_MB"
@@ -150,16 +150,5 @@ def install() -> bool:
     """Wrap `DatasetReader.get_item` when `LEROBOT_ONESTEP_FRAME_CACHE=1`; return whether it is wrapped."""
     if os.environ.get(ENV_VAR, "0") != "1":
         return False
-    from lerobot.datasets.dataset_reader import DatasetReader
-
-    underneath = DatasetReader.get_item
-    if getattr(underneath, "_onestep_frames_underneath", None) is not None:
-        return True
-
-    def get_item(self, idx):
-        return cached_frame_item(self, idx) if cacheable(self) else underneath(self, idx)
-
-    get_item._onestep_frames_underneath = underneath
-    get_item.__doc__ = underneath.__doc__
-    DatasetReader.get_item = get_item
+    wrap_get_item("_onestep_frames_underneath", cached_frame_item, cacheable)
     return True

@@ -101,20 +101,27 @@ def cached_get_item(reader, idx: int, cache: TabularColumns | None = None) -> di
     return item
 
 
+def wrap_get_item(marker: str, serve, serves) -> None:
+    """Make `DatasetReader.get_item` answer with `serve(reader, idx)` for the readers `serves(reader)` accepts
+    and with the method underneath otherwise; the wrapper keeps that method as its attribute `marker`, so
+    wrapping twice under one marker is a no-op (the tabular and the frame cache each wrap once)."""
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    underneath = DatasetReader.get_item
+    if getattr(underneath, marker, None) is not None:
+        return
+
+    def get_item(self, idx):
+        return serve(self, idx) if serves(self) else underneath(self, idx)
+
+    setattr(get_item, marker, underneath)
+    get_item.__doc__ = underneath.__doc__
+    DatasetReader.get_item = get_item
+
+
 def install() -> bool:
     """Patch `DatasetReader.get_item` when `LEROBOT_ONESTEP_TABULAR_CACHE=1`; return whether it is patched."""
     if os.environ.get(ENV_VAR, "0") != "1":
         return False
-    from lerobot.datasets.dataset_reader import DatasetReader
-
-    original = DatasetReader.get_item
-    if getattr(original, "_onestep_original", None) is not None:
-        return True
-
-    def get_item(self, idx):
-        return cached_get_item(self, idx) if cacheable(self) else original(self, idx)
-
-    get_item._onestep_original = original
-    get_item.__doc__ = original.__doc__
-    DatasetReader.get_item = get_item
+    wrap_get_item("_onestep_original", cached_get_item, cacheable)
     return True

@@ -8,12 +8,12 @@ step (the EMA teacher of one-stage training is still learning the field it boots
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
+from .checkpoint import read_json
 from .configuration_onestep_flow import OneStepFlowConfig
 
 # Fields that must agree for the teacher to read the student's observation window and for its weights to
@@ -23,9 +23,11 @@ ARCHITECTURE_FIELDS = (
     "vision_backbone", "use_group_norm", "use_separate_rgb_encoder_per_camera", "crop_shape",
     "point_cloud_encoder", "point_cloud_num_points", "use_point_cloud_color", "point_cloud_hidden_dims",
 )
-# Targets that call the teacher with spans dt > 0; a flow-matching teacher (use_rcaf=False) never learnt them.
+
+
 def span_queries(config: OneStepFlowConfig) -> list[str]:
-    """The settings of `config` under which its consistency target queries the teacher at spans dt > 0."""
+    """The settings of `config` under which its consistency target queries the teacher at spans dt > 0,
+    which a flow-matching teacher (use_rcaf=False) never learnt."""
     if config.consistency_target != "rcaf":
         return [f"consistency_target={config.consistency_target!r}"]
     out = []
@@ -51,10 +53,8 @@ def load_teacher_config(path: str | Path, student: OneStepFlowConfig) -> OneStep
             f"OneStepFlowConfig.teacher_path={str(path)!r}: expected a checkpoint directory with config.json "
             "and model.safetensors (a lerobot-train run's checkpoints/<step>/pretrained_model)."
         )
-    try:
-        kind = json.loads(config_file.read_text()).get("type")
-    except json.JSONDecodeError as err:
-        raise ValueError(f"OneStepFlowConfig.teacher_path: {config_file} is not valid JSON ({err}).") from None
+    config = read_json(config_file)  # a broken file is named, with the earlier checkpoint to use
+    kind = config.get("type") if isinstance(config, dict) else None
     if kind != "onestep_flow":
         raise ValueError(
             f"OneStepFlowConfig.teacher_path: {config_file} is a {kind!r} checkpoint; the teacher must be an "
