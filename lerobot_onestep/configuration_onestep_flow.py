@@ -12,7 +12,7 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig, LRSch
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from .errors import OneStepFlowConfigError
-from .losses import CFM_NEGATIVES, MEANFLOW_VELOCITIES, RCAF_ANCHORS, RCAF_FORMS, RCAF_TAILS
+from .losses import CFM_NEGATIVES, CONSISTENCY_DISTANCES, MEANFLOW_VELOCITIES, RCAF_ANCHORS, RCAF_FORMS, RCAF_TAILS
 from .pointcloud import OBS_POINT_CLOUD, POINT_CLOUD_CHANNELS
 from .schedule import WarmupStableDecaySchedulerConfig
 
@@ -142,6 +142,11 @@ class OneStepFlowConfig(PreTrainedConfig):
             teacher needs a target that queries it at dt = 0 only, the distillation recipe (`rcaf_anchor=model`,
             `rcaf_form=direct`, `rcaf_tail=instantaneous`). Read only by training: a saved student does not
             need the teacher to act. None: one-stage training with the EMA teacher.
+        consistency_loss: Distance of the consistency part's regression onto an RCAF or ManiFlow target
+            (`losses.rcaf_loss`): "l2", the squared error of the paper's Eq. 6, or "l1", the absolute error (not
+            in the paper; ACT's loss), which where the student cannot resolve a target that jumps between modes
+            settles on one of them instead of their mean. MeanFlow keeps its own weighted squared error
+            (`meanflow_loss_power`), so "l1" with `consistency_target="meanflow"` is refused.
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
             variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.
@@ -246,6 +251,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     consistency_warmup_steps: int = 0
     rcaf_query_fraction: float = 0.0
     teacher_path: str | None = None
+    consistency_loss: str = "l2"
     meanflow_velocity: str = "model"
     meanflow_loss_power: float = 1.0
     freq_weight: float = 0.2
@@ -400,6 +406,13 @@ class OneStepFlowConfig(PreTrainedConfig):
             "rcaf_query_fraction",
             is_real(self.rcaf_query_fraction) and 0 <= self.rcaf_query_fraction <= 1,
             "a number in [0, 1]",
+        )
+        check(
+            "consistency_loss",
+            self.consistency_loss in CONSISTENCY_DISTANCES
+            and (self.consistency_loss == "l2" or self.consistency_target != "meanflow"),
+            f"one of {CONSISTENCY_DISTANCES}, and 'l2' with consistency_target='meanflow' (MeanFlow weights its own "
+            "squared error)",
         )
         check("meanflow_velocity", self.meanflow_velocity in MEANFLOW_VELOCITIES, f"one of {MEANFLOW_VELOCITIES}")
         check("meanflow_loss_power", is_real(self.meanflow_loss_power) and self.meanflow_loss_power >= 0, "a number >= 0")

@@ -323,14 +323,25 @@ def rcaf_target(
     )
 
 
-def rcaf_loss(v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None) -> Tensor:
+CONSISTENCY_DISTANCES = ("l2", "l1")
+"""Distances of `rcaf_loss`: the paper's squared error, or the absolute error (not in the paper)."""
+
+
+def rcaf_loss(v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None, *, distance: str = "l2") -> Tensor:
     """RCAF regression loss, Eq. 6 (eq:loss_rcaf_final): student velocity vs the RCAF target.
 
     ``mean_b masked_mean((v_pred - v_target)^2)`` with ``v_target`` from `rcaf_target` (already
-    detached). Returns a scalar.
+    detached), for ``distance="l2"`` (the paper). ``distance="l1"`` (not in the paper) takes
+    ``|v_pred - v_target|`` instead: where the student cannot resolve a target that jumps between modes
+    across noise space (the flow map of multimodal demonstrations), squared error settles on the modes'
+    mean, a blend, while absolute error settles on a median, one of the modes per element (ACT's loss).
+    Returns a scalar.
     """
+    if distance not in CONSISTENCY_DISTANCES:
+        raise ValueError(f"distance must be one of {CONSISTENCY_DISTANCES}, got {distance!r}")
     _check_action_pair("v_pred", v_pred, "v_target", v_target)
-    return masked_mean((v_pred - v_target).square(), valid).mean()
+    error = v_pred - v_target
+    return masked_mean(error.square() if distance == "l2" else error.abs(), valid).mean()
 
 
 # ========= MeanFlow: the average-velocity identity ============

@@ -585,7 +585,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             if cfg.consistency_target == "meanflow":
                 loss_cons = losses.meanflow_loss(v_s, v_target_c, valid=valid[cons], power=cfg.meanflow_loss_power)
             else:
-                loss_cons = losses.rcaf_loss(v_s, v_target_c, valid=valid[cons])
+                loss_cons = losses.rcaf_loss(v_s, v_target_c, valid=valid[cons], distance=cfg.consistency_loss)
             total = total + loss_cons
             info[f"loss_{cfg.consistency_target}"] = loss_cons.item()
 

@@ -92,6 +92,7 @@ def test_delta_indices():
         ("num_inference_steps", 0),
         ("ema_decay", 1.0),
         ("consistency_target", "shortcut"),
+        ("consistency_loss", "huber"),
         ("mask_sigma", 0.0),
         ("focal_alpha", -1.0),
         ("cfm_margin", -0.1),
@@ -119,6 +120,13 @@ def test_invalid_values_name_field_and_value(field, value):
         OneStepFlowConfig(**{field: value})
     assert f"OneStepFlowConfig.{field}" in str(err.value)
     assert repr(value) in str(err.value) or str(value) in str(err.value)
+
+
+def test_consistency_loss_l1_is_refused_with_meanflow():
+    assert OneStepFlowConfig(consistency_loss="l1").consistency_loss == "l1"
+    assert OneStepFlowConfig().consistency_loss == "l2"  # the paper's Eq. 6
+    with pytest.raises(OneStepFlowConfigError, match="consistency_loss='l1'.*meanflow"):
+        OneStepFlowConfig(consistency_loss="l1", consistency_target="meanflow")
 
 
 def test_validate_features_requires_action_and_an_input():

@@ -295,6 +295,31 @@ def test_rcaf_and_flow_matching_losses_are_masked_mse() -> None:
     torch.testing.assert_close(flow_matching_loss(v_pred, v_target, valid), expected)
 
 
+def test_rcaf_loss_l1_is_the_masked_absolute_error_and_picks_a_mode_where_l2_blends() -> None:
+    v_pred, v_target = _randn(3, 4, 2), _randn(3, 4, 2, seed=1)
+    torch.testing.assert_close(rcaf_loss(v_pred, v_target, distance="l1"), F.l1_loss(v_pred, v_target))
+    valid = torch.ones(3, 4, dtype=torch.bool)
+    valid[:, 3] = False
+    expected = F.l1_loss(v_pred[:, :3], v_target[:, :3])
+    torch.testing.assert_close(rcaf_loss(v_pred, v_target, valid, distance="l1"), expected)
+    # One prediction fitted to targets that split 60 / 40 between two modes (+1 / -1), as a student that
+    # cannot resolve where a flow map jumps: squared error lands on the blend 0.2, absolute error on +1.
+    targets = torch.cat([torch.ones(6, 1, 1), -torch.ones(4, 1, 1)])
+    fitted = {}
+    for distance in ("l2", "l1"):
+        pred = torch.zeros(1, 1, 1, requires_grad=True)
+        opt = torch.optim.SGD([pred], lr=0.05)
+        for _ in range(400):
+            opt.zero_grad()
+            rcaf_loss(pred.expand_as(targets), targets, distance=distance).backward()
+            opt.step()
+        fitted[distance] = pred.item()
+    assert fitted["l2"] == pytest.approx(0.2, abs=0.02)
+    assert fitted["l1"] == pytest.approx(1.0, abs=0.06)
+    with pytest.raises(ValueError, match="distance must be one of"):
+        rcaf_loss(v_pred, v_target, distance="huber")
+
+
 # ========= DTFC ============
 
 

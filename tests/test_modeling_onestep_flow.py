@@ -615,7 +615,9 @@ def test_consistency_warmup_moves_the_target_from_the_ot_velocity_to_the_teacher
     randomise_heads(policy)
     captured = []
     real = losses.rcaf_loss
-    monkeypatch.setattr(losses, "rcaf_loss", lambda v_pred, v_target, valid=None: captured.append(v_target) or real(v_pred, v_target, valid))
+    monkeypatch.setattr(
+        losses, "rcaf_loss", lambda v_pred, v_target, valid=None, **kw: captured.append(v_target) or real(v_pred, v_target, valid, **kw)
+    )
     batch = make_batch(with_image=False)
     weights = iter([0.0, 1.0, 0.25])
     monkeypatch.setattr(policy, "consistency_target_weight", lambda: next(weights))
@@ -637,3 +639,28 @@ def test_consistency_warmup_moves_the_target_from_the_ot_velocity_to_the_teacher
         policy.optimizer_step.fill_(step)
         assert policy.consistency_target_weight() == expected
     assert make_policy(state_features).consistency_target_weight() == 1.0  # off by default (the paper)
+
+
+def test_consistency_loss_l1_regresses_the_consistency_part_with_absolute_error(state_features, monkeypatch):
+    calls = []
+    real = losses.rcaf_loss
+
+    def spy(v_pred, v_target, valid=None, **kw):
+        calls.append((v_pred.detach(), v_target, valid, kw))
+        return real(v_pred, v_target, valid, **kw)
+
+    monkeypatch.setattr(losses, "rcaf_loss", spy)
+    batch = make_batch(with_image=False)
+    infos = {}
+    for distance in ("l2", "l1"):
+        policy = make_policy(state_features, consistency_loss=distance).train()
+        randomise_heads(policy)
+        _, infos[distance] = policy.forward(batch)
+    (p2, t2, m2, kw2), (p1, t1, m1, kw1) = calls
+    assert kw2 == {"distance": "l2"} and kw1 == {"distance": "l1"}
+    # The same step, targets and predictions (same seed and weights): only the distance differs.
+    torch.testing.assert_close(t1, t2)
+    torch.testing.assert_close(p1, p2)
+    assert infos["l1"]["loss_rcaf"] == pytest.approx(losses.masked_mean((p1 - t1).abs(), m1).mean().item(), rel=1e-5)
+    assert infos["l2"]["loss_rcaf"] == pytest.approx(losses.masked_mean((p2 - t2).square(), m2).mean().item(), rel=1e-5)
+    assert infos["l1"]["loss_rcaf"] != pytest.approx(infos["l2"]["loss_rcaf"])
