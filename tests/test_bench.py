@@ -12,7 +12,9 @@ from lerobot_onestep.bench import all_finite, param_count, random_observation, r
 from lerobot_onestep.bench.diagnostics import expert_chunks, run_diagnostics
 from lerobot_onestep.bench.latency import (
     act_inference_params,
+    CAMERA_KEYS,
     build_act,
+    build_camera_policies,
     build_diffusion,
     build_onestep,
     diffusion_down_dims,
@@ -189,6 +191,57 @@ def test_latency_runs_under_bf16_autocast_and_refuses_an_unknown_precision():
     assert result["precision"] == "bf16" and result["act"]["ms"] > 0 and result["diffusion"]["ddim10"] > 0
     with pytest.raises(ValueError, match="precision='fp16'"):
         run_latency(precision="fp16", **kwargs)
+
+
+def test_latency_camera_row_times_both_so101_camera_policies_at_bench_size(tmp_path, capsys):
+    from lerobot_onestep.bench.latency import main
+
+    path = tmp_path / "latency_camera.json"
+    assert main(["--camera", "--quick", "--json", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "camera row" in out and "diffusion" not in out  # --camera times the camera row only
+    result = json.loads(path.read_text())
+    observation = result["observation"]
+    assert (observation["state_dim"], observation["action_dim"], observation["n_obs_steps"]) == (6, 6, 1)
+    assert observation["cameras"] == list(CAMERA_KEYS) and observation["image_shape"] == [3, 64, 64]
+    onestep, act = result["onestep_flow"], result["act"]
+    for ms in (onestep["1"], onestep["10"], act["ms"]):
+        assert math.isfinite(ms) and ms > 0
+    assert result["repeats"] == {"warmup": 1, "timed": 3}
+    assert onestep["ditx_calls"] == {"1": {"student": 0, "ema": 1}, "10": {"student": 0, "ema": 10}}
+    assert result["ditx_calls_ok"] is True
+    # The bench size of sim.methods.SIZES / ACT_SIZES, each with a ResNet-18 over both cameras.
+    assert onestep["model"] == {"n_layers": 4, "dim_model": 128, "n_heads": 4}
+    assert (act["dim_model"], act["dim_feedforward"], act["chunk_size"], act["n_action_steps"]) == (104, 650, 16, 8)
+    for entry in (onestep, act):
+        assert entry["image_features"] == list(CAMERA_KEYS) and entry["vision_backbone"] == "resnet18"
+        assert 0 < entry["image_encoder_params"] < entry["params"]
+    assert onestep["flops_per_chunk"]["10"] > onestep["flops_per_chunk"]["1"] > 0 and act["flops_per_chunk"] > 0
+    assert result["ratios"] == {
+        "onestep_nfe1_over_act": onestep["1"] / act["ms"], "nfe10_over_nfe1": onestep["10"] / onestep["1"]
+    }
+    assert all_finite(result)
+
+
+def test_camera_row_policies_encode_both_cameras_once_per_chunk():
+    onestep, act = build_camera_policies()
+    for config in (onestep.config, act.config):
+        assert list(config.image_features) == list(CAMERA_KEYS)
+        assert config.robot_state_feature.shape == (6,) and config.action_feature.shape == (6,)
+        assert config.pretrained_backbone_weights is None
+    assert onestep.config.n_obs_steps == 1 and act.config.n_obs_steps == 1
+    observation = random_observation({"input_features": onestep.config.input_features}, 1, 1,
+                                     torch.Generator().manual_seed(0))
+    calls = []
+    for encoder in (*onestep.model.encoder.image_encoders, *onestep.ema_model.encoder.image_encoders):
+        encoder.register_forward_hook(lambda *_: calls.append("onestep"))
+    act.model.backbone.register_forward_hook(lambda *_: calls.append("act"))
+    onestep.config.num_inference_steps = 10
+    with torch.no_grad():
+        assert onestep.predict_action_chunk(observation).shape == (1, 8, 6)
+        assert act.predict_action_chunk({k: v[:, -1] for k, v in observation.items()}).shape == (1, 16, 6)
+    # The shared ResNet runs once per camera per chunk, whatever the NFE.
+    assert calls == ["onestep", "onestep", "act", "act"]
 
 
 def test_synthetic_task_has_two_modes_with_a_shared_start_and_goal():

@@ -59,14 +59,16 @@ def vector_features(
     action_dim: int,
     env_state_dim: int | None = None,
     image_shape: tuple[int, int, int] | None = None,
+    camera_keys: Sequence[str] = (CAMERA_KEY,),
 ) -> dict[str, dict[str, PolicyFeature]]:
     """`input_features` / `output_features` for a config: a state vector, optionally an environment
-    state and one camera, and a flat action."""
+    state and cameras (`camera_keys`, each of `image_shape`; one camera by default), and a flat action."""
     inputs = {OBS_STATE: PolicyFeature(FeatureType.STATE, (state_dim,))}
     if env_state_dim is not None:
         inputs[OBS_ENV_STATE] = PolicyFeature(FeatureType.ENV, (env_state_dim,))
     if image_shape is not None:
-        inputs[CAMERA_KEY] = PolicyFeature(FeatureType.VISUAL, tuple(image_shape))
+        for key in camera_keys:
+            inputs[key] = PolicyFeature(FeatureType.VISUAL, tuple(image_shape))
     return {"input_features": inputs, "output_features": {ACTION: PolicyFeature(FeatureType.ACTION, (action_dim,))}}
 
 

@@ -20,9 +20,18 @@ FLOPs per chunk come from `torch.utils.flop_counter.FlopCounterMode` (matmuls, c
 attention); `roofline_fraction` is the CPU-size NFE-1 chunk's achieved FLOP/s over the FLOP/s this
 machine reaches on a large float32 matmul.
 
-    python -m lerobot_onestep.bench.latency [--quick] [--json PATH] [--device cuda] [--precision bf16] [--compile]
+The camera row (`--camera`, timed on its own) is the SO-101 `pixels_agent_pos` track's policies as
+`lerobot-onestep bench success --size bench --train-arg=--policy.n_obs_steps=1` trains them:
+`observation.state` (6 joint positions) and two 3x64x64 cameras (`observation.images.front`, `.wrist`),
+one observation step, horizon 16 / 8 executed, 6-d actions; onestep_flow at bench size (DiTX 4 x 128) at
+NFE 1 and 10 against ACT at bench size (width 104, chunking 16 / 8). Each policy's ResNet-18 (trained from
+scratch: no download) encodes both cameras inside the timed chunk, once per chunk whatever the NFE.
 
-Exits with status 1 when a ratio target is missed or an NFE-N chunk does not make exactly N DiTX calls.
+    python -m lerobot_onestep.bench.latency [--quick] [--json PATH] [--device cuda] [--precision bf16] [--compile]
+    python -m lerobot_onestep.bench.latency --camera [--quick] [--json PATH]
+
+Exits with status 1 when a ratio target is missed (the camera row has none) or an NFE-N chunk does not
+make exactly N DiTX calls.
 """
 
 from __future__ import annotations
@@ -33,7 +42,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
@@ -42,9 +51,12 @@ from lerobot.policies.act.configuration_act import ACTConfig
 from lerobot.policies.act.modeling_act import ACTPolicy
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+from lerobot.utils.constants import OBS_IMAGES
 
 from ..modeling_onestep_flow import OneStepFlowPolicy
-from ..sim.methods import ACT_FEEDFORWARD_RATIO
+from ..sim.methods import ACT_FEEDFORWARD_RATIO, ACT_SIZES, SIZES
+from ..sim.so101_config import ACTION_DIM as SO101_ACTION_DIM
+from ..sim.so101_config import AGENT_POS_DIM, CAMERA, PIXELS_AGENT_POS_IMAGE_SIZE, WRIST_CAMERA
 from . import (
     SizeSpec,
     machine_info,
@@ -66,10 +78,17 @@ TARGETS = {"nfe1_over_nfe10": 0.15, "onestep_over_diffusion100": 0.05}
 MATMUL_SIZE = 2048
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
 
+# The camera row: SO-101's pixels_agent_pos track at the benchmark's bench size, one observation step.
+CAMERA_KEYS = (f"{OBS_IMAGES}.{CAMERA}", f"{OBS_IMAGES}.{WRIST_CAMERA}")
+CAMERA_IMAGE_SHAPE = (3, PIXELS_AGENT_POS_IMAGE_SIZE, PIXELS_AGENT_POS_IMAGE_SIZE)
+CAMERA_N_OBS_STEPS = 1
+CAMERA_SIZE = "bench"
+CAMERA_NFES = (1, 10)
+
 # (warm-up rounds, timed rounds) per group of variants.
 REPEATS = {
-    "full": {"cpu": (3, 30), "paper": (2, 10), "matmul": (1, 7)},
-    "quick": {"cpu": (2, 8), "paper": (1, 3), "matmul": (1, 3)},
+    "full": {"cpu": (3, 30), "paper": (2, 10), "matmul": (1, 7), "camera": (5, 50)},
+    "quick": {"cpu": (2, 8), "paper": (1, 3), "matmul": (1, 3), "camera": (1, 3)},
 }
 
 
@@ -128,10 +147,10 @@ def observation_features() -> dict:
     return vector_features(STATE_DIM, ACTION_DIM, env_state_dim=ENV_STATE_DIM)
 
 
-def build_onestep(overrides: Mapping, features: Mapping, seed: int = 0) -> OneStepFlowPolicy:
-    config = make_config(
-        overrides, features, horizon=HORIZON, n_obs_steps=N_OBS_STEPS, n_action_steps=N_ACTION_STEPS
-    )
+def build_onestep(
+    overrides: Mapping, features: Mapping, seed: int = 0, n_obs_steps: int = N_OBS_STEPS
+) -> OneStepFlowPolicy:
+    config = make_config(overrides, features, horizon=HORIZON, n_obs_steps=n_obs_steps, n_action_steps=N_ACTION_STEPS)
     torch.manual_seed(seed)
     return OneStepFlowPolicy(config).eval()
 
@@ -249,6 +268,41 @@ def ditx_calls_per_chunk(policy: OneStepFlowPolicy, observation: dict, nfe: int)
     finally:
         remove()
     return dict(counts)
+
+
+def policy_flag_overrides(flags: Sequence[str]) -> dict[str, int]:
+    """Config overrides {name: value} from integer `--policy.name=value` lerobot-train flags (a size of
+    `sim.methods.SIZES` or `ACT_SIZES`), so the camera row builds what the benchmark trains."""
+    overrides = {}
+    for flag in flags:
+        name, sep, value = flag.removeprefix("--policy.").partition("=")
+        if not flag.startswith("--policy.") or not sep or not value.isdigit():
+            raise ValueError(f"flag {flag!r} is not of the form '--policy.NAME=INTEGER'.")
+        overrides[name] = int(value)
+    return overrides
+
+
+def camera_features() -> dict:
+    """SO-101 pixels_agent_pos: 6 joint positions, the front and wrist cameras, 6-d joint targets."""
+    return vector_features(
+        AGENT_POS_DIM, SO101_ACTION_DIM, image_shape=CAMERA_IMAGE_SHAPE, camera_keys=CAMERA_KEYS
+    )
+
+
+def build_camera_policies(seed: int = 0) -> tuple[OneStepFlowPolicy, ACTPolicy]:
+    """onestep_flow and ACT of the camera row, at the benchmark's bench size (`SIZES`, `ACT_SIZES`)."""
+    features = camera_features()
+    onestep = build_onestep(
+        policy_flag_overrides(SIZES[CAMERA_SIZE][0]), features, seed, n_obs_steps=CAMERA_N_OBS_STEPS
+    )
+    act_size = policy_flag_overrides(ACT_SIZES[CAMERA_SIZE])
+    act = build_act(features, act_size["dim_model"], seed)
+    if act.config.dim_feedforward != act_size["dim_feedforward"]:
+        raise ValueError(
+            f"ACT dim_feedforward={act.config.dim_feedforward} differs from the benchmark's "
+            f"{act_size['dim_feedforward']} (ACT_SIZES[{CAMERA_SIZE!r}])."
+        )
+    return onestep, act
 
 
 # ========= benchmark ============
@@ -460,6 +514,142 @@ def run_latency(
     return result
 
 
+def run_camera_latency(
+    quick: bool = False,
+    json_path: str | None = None,
+    repeats: tuple[int, int] | None = None,
+    seed: int = 0,
+    device: str = "cpu",
+    precision: str = "fp32",
+    compile: bool = False,
+    verbose: bool = True,
+) -> dict:
+    """Time the camera row (module docstring): onestep_flow at NFE 1 and 10 and ACT, round-robin.
+
+    Args:
+        quick: `REPEATS["quick"]["camera"]` rounds instead of the full mode's.
+        json_path: where to write the result, or None.
+        repeats: (warm-up, timed) rounds overriding the mode's.
+        seed: seed of the weights and of the observation.
+        device: torch device of the policies ("cpu", "cuda", ...).
+        precision: "fp32", or "bf16" (bfloat16 autocast).
+        compile: time `torch.compile(policy.predict_action_chunk)` of both policies.
+        verbose: print the block.
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision={precision!r} is invalid: expected one of {sorted(PRECISIONS)}.")
+    device = torch.device(device)
+    warm, timed = repeats if repeats is not None else REPEATS["quick" if quick else "full"]["camera"]
+    features = camera_features()
+    onestep, act = (policy.to(device) for policy in build_camera_policies(seed))
+    observation = random_observation(features, 1, CAMERA_N_OBS_STEPS, torch.Generator().manual_seed(seed))
+    observation = {key: value.to(device) for key, value in observation.items()}
+    # ACT reads the current observation only (no time axis).
+    act_observation = {key: value[:, -1] for key, value in observation.items()}
+    machine = machine_info()
+    machine["device"] = torch.cuda.get_device_name(device) if device.type == "cuda" else device.type
+
+    acting, idle = ("ema", "student") if onestep.config.use_ema_for_inference else ("student", "ema")
+    ditx_calls = {str(n): ditx_calls_per_chunk(onestep, observation, n) for n in CAMERA_NFES}
+    ditx_ok = all(calls[acting] == int(n) and calls[idle] == 0 for n, calls in ditx_calls.items())
+
+    def act_chunk() -> torch.Tensor:
+        with torch.no_grad():
+            return act.predict_action_chunk(act_observation)
+
+    fns = {str(n): on_device(chunk_at_nfe(onestep, observation, n), device, precision) for n in CAMERA_NFES}
+    fns["act"] = on_device(act_chunk, device, precision)
+    flops = {name: count_flops(fn) for name, fn in fns.items()}
+    if compile:
+        for policy in (onestep, act):
+            policy.predict_action_chunk = torch.compile(policy.predict_action_chunk)
+    measured = round_robin_ms(fns, warm, timed)
+
+    encoder = onestep.model.encoder
+    result = {
+        "machine": machine,
+        "mode": "quick" if quick else "full",
+        "precision": precision,
+        "compile": compile,
+        "repeats": {"warmup": warm, "timed": timed},
+        "observation": {
+            "track": "so101 pixels_agent_pos",
+            "state_dim": AGENT_POS_DIM,
+            "cameras": list(CAMERA_KEYS),
+            "image_shape": list(CAMERA_IMAGE_SHAPE),
+            "action_dim": SO101_ACTION_DIM,
+            "n_obs_steps": CAMERA_N_OBS_STEPS,
+            "horizon": HORIZON,
+            "n_action_steps": N_ACTION_STEPS,
+            "batch_size": 1,
+        },
+        "onestep_flow": {
+            **{str(n): measured[str(n)] for n in CAMERA_NFES},
+            "size": CAMERA_SIZE,
+            "model": {k: getattr(onestep.config, k) for k in ("n_layers", "dim_model", "n_heads")},
+            "vision_backbone": onestep.config.vision_backbone,
+            "image_features": list(onestep.config.image_features),
+            "params": param_count(onestep.model),
+            "image_encoder_params": param_count(encoder.image_encoders),
+            "acting_model": "ema_model" if onestep.config.use_ema_for_inference else "model",
+            "ditx_calls": ditx_calls,
+            "flops_per_chunk": {str(n): flops[str(n)] for n in CAMERA_NFES},
+        },
+        "act": {
+            "ms": measured["act"],
+            "size": CAMERA_SIZE,
+            "dim_model": act.config.dim_model,
+            "dim_feedforward": act.config.dim_feedforward,
+            "chunk_size": act.config.chunk_size,
+            "n_action_steps": act.config.n_action_steps,
+            "vision_backbone": act.config.vision_backbone,
+            "image_features": list(act.config.image_features),
+            "params": param_count(act),
+            "params_at_inference": act_inference_params(act),
+            "image_encoder_params": param_count(act.model.backbone),
+            "flops_per_chunk": flops["act"],
+        },
+        "ratios": {
+            "onestep_nfe1_over_act": measured["1"] / measured["act"],
+            "nfe10_over_nfe1": measured["10"] / measured["1"],
+        },
+        "ditx_calls_ok": ditx_ok,
+    }
+    result["machine"]["loadavg_1min_at_end"] = round(os.getloadavg()[0], 2)
+    write_json(result, json_path)
+    if verbose:
+        print(format_camera_table(result))
+    return result
+
+
+def format_camera_table(result: Mapping) -> str:
+    m, o, e, a = result["machine"], result["observation"], result["onestep_flow"], result["act"]
+    c, h, w = o["image_shape"]
+    lines = [
+        f"camera row: ms per action chunk (median of {result['repeats']['timed']}, batch 1, {result['mode']} mode, "
+        f"{result['precision']}{', compiled' if result['compile'] else ''}); {m['device']}, {m['platform']}, "
+        f"torch {m['torch']}, {m['torch_threads']} threads",
+        f"SO-101 pixels_agent_pos: {o['state_dim']}-d state + {len(o['cameras'])} cameras {c}x{h}x{w}, "
+        f"{o['n_obs_steps']} obs step, horizon {o['horizon']} / {o['n_action_steps']}, {o['action_dim']}-d actions",
+        f"{'policy':<30}{'params':>10}{'ResNet':>10}{'ms':>10}{'GFLOP':>10}",
+    ]
+    model = e["model"]
+    for n in CAMERA_NFES:
+        label = f"onestep_flow {model['n_layers']}x{model['dim_model']} NFE {n}"
+        lines.append(
+            f"{label:<30}{e['params'] / 1e6:>9.2f}M{e['image_encoder_params'] / 1e6:>9.2f}M{e[str(n)]:>10.2f}"
+            f"{e['flops_per_chunk'][str(n)] / 1e9:>10.3f}"
+        )
+    label = f"act (dim {a['dim_model']}, chunk {a['chunk_size']}/{a['n_action_steps']})"
+    lines.append(
+        f"{label:<30}{a['params'] / 1e6:>9.2f}M{a['image_encoder_params'] / 1e6:>9.2f}M{a['ms']:>10.2f}"
+        f"{a['flops_per_chunk'] / 1e9:>10.3f}  ({a['params_at_inference'] / 1e6:.2f}M at inference)"
+    )
+    lines.extend(f"{name}: {value:.4f}" for name, value in result["ratios"].items())
+    lines.append(f"NFE N makes exactly N DiTX calls: {result['ditx_calls_ok']}")
+    return "\n".join(lines)
+
+
 def format_table(result: Mapping, nfes: tuple[int, ...] = NFES) -> str:
     m = result["machine"]
     lines = [
@@ -502,7 +692,11 @@ def format_table(result: Mapping, nfes: tuple[int, ...] = NFES) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="CPU size only, few repeats; under a minute.")
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="CPU size only (with --camera: the camera row), few repeats; under a minute.",
+    )
     parser.add_argument("--json", default=None, help="Write the result as JSON here.")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice).")
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cuda (default cpu).")
@@ -514,9 +708,24 @@ def main(argv: list[str] | None = None) -> int:
         metavar="WIDTH",
         help="also time the success tables' diffusion, U-Net WIDTH/2x/4x (e.g. 128), beside the matched one",
     )
+    parser.add_argument(
+        "--camera",
+        action="store_true",
+        help="time only the camera row: SO-101 pixels_agent_pos (2 cameras 64 px), onestep_flow NFE 1 / 10 and ACT",
+    )
     args = parser.parse_args(argv)
+    if args.camera and args.diffusion_win is not None:
+        parser.error("--diffusion-win times the state row; --camera times only the camera row.")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
+    if args.camera:
+        result = run_camera_latency(
+            quick=args.quick, json_path=args.json, device=args.device, precision=args.precision, compile=args.compile
+        )
+        if not result["ditx_calls_ok"]:
+            print("FAILED: NFE N != N DiTX calls", file=sys.stderr)
+            return 1
+        return 0
     result = run_latency(
         quick=args.quick,
         json_path=args.json,

@@ -38,6 +38,11 @@ RECIPES: dict[str, dict] = {
         "rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_query_fraction": 0.25, "rcaf_tail": "instantaneous",
         "recursive_steps": 9,
     },
+    # The distillation recipe regressed with absolute instead of squared error (`consistency_loss`).
+    "distill_l1": {
+        "rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_query_fraction": 0.25, "rcaf_tail": "instantaneous",
+        "recursive_steps": 9, "consistency_loss": "l1",
+    },
     # MeanFlow's average-velocity identity, with the sample's x1 - x0 (MeanFlow, MP1) or the EMA teacher's
     # v(x, t, 0) as the instantaneous velocity, and the flow-map recipe's query coverage.
     "meanflow_data": {"consistency_target": "meanflow", "meanflow_velocity": "data", "rcaf_query_fraction": 0.25},
