@@ -85,6 +85,8 @@ def test_paper_and_flowmap_recipes_name_their_rcaf_target_and_parse_into_configs
                 overrides[key] = float(value) if key == "rcaf_query_fraction" else value
             elif key == "consistency_warmup_steps":
                 overrides[key] = int(value)
+            elif key == "consistency_loss":
+                overrides[key] = value
         return PreTrainedConfig.get_choice_class("onestep_flow")(**overrides)
 
     assert (config(paper).rcaf_anchor, config(paper).rcaf_form, config(paper).rcaf_query_fraction) == (
@@ -109,6 +111,10 @@ def test_paper_and_flowmap_recipes_name_their_rcaf_target_and_parse_into_configs
     assert config(distill).consistency_warmup_steps == 0
     both = config(resolve_method("onestep_flow_distill_q50_w200", "curve"))
     assert (both.rcaf_query_fraction, both.consistency_warmup_steps) == (0.5, 200)
+    absolute = resolve_method("onestep_flow_distill_w500_l1", "curve")
+    assert absolute.run == "onestep_flow_distill_w500_l1"
+    assert (config(absolute).consistency_loss, config(absolute).consistency_warmup_steps) == ("l1", 500)
+    assert config(distill).consistency_loss == "l2"
 
 
 def test_meanflow_methods_name_their_target_and_parse_into_configs():

@@ -125,7 +125,7 @@ METHOD_HELP = (
     "onestep_flow_flowmap (model anchor, direct form, query coverage), onestep_flow_distill (the same with an "
     "instantaneous 9-step tail: distills the flow part's 10-step Euler sampler; onestep_flow_distill_qNN puts "
     "NN% of the consistency part at the query point instead of 25%; _wNNN warms its target up from x1 - x0 over "
-    "NNN steps, --policy.consistency_warmup_steps), onestep_flow_2stage (two-stage "
+    "NNN steps, --policy.consistency_warmup_steps; _l1 regresses it with absolute error, --policy.consistency_loss=l1), onestep_flow_2stage (two-stage "
     "distillation: the distillation recipe with the task's finished fm run, trained first for --steps steps, as "
     "its frozen teacher and initial weights; its steps count the student's only), onestep_flow_meanflow (MeanFlow's "
     "average-velocity target, the EMA teacher's instantaneous velocity, query coverage; onestep_flow_meanflow_data "
@@ -180,7 +180,7 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         run, flags, nfe = "onestep_flow_paper", (*ONESTEP_FLAGS, *PAPER_RCAF_FLAGS), 1
     elif base == "onestep_flow_flowmap":
         run, flags, nfe = "onestep_flow_flowmap", (*ONESTEP_FLAGS, *FLOWMAP_RCAF_FLAGS), 1
-    elif match := re.fullmatch(r"onestep_flow_distill(?:_q(\d+))?(?:_w(\d+))?", base):
+    elif match := re.fullmatch(r"onestep_flow_distill(?:_q(\d+))?(?:_w(\d+))?(_l1)?", base):
         run, flags, nfe = base, (*ONESTEP_FLAGS, *DISTILL_RCAF_FLAGS), 1
         if match.group(1) is not None:
             share = int(match.group(1))
@@ -190,6 +190,8 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
                      f"--policy.rcaf_query_fraction={share / 100}")
         if match.group(2) is not None:
             flags = (*flags, f"--policy.consistency_warmup_steps={int(match.group(2))}")
+        if match.group(3):
+            flags = (*flags, "--policy.consistency_loss=l1")
     elif match := re.fullmatch(r"onestep_flow_meanflow(_data)?", base):
         run, flags, nfe = base, (*ONESTEP_FLAGS, *MEANFLOW_FLAGS), 1
         if match.group(1):
