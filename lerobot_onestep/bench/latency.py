@@ -261,6 +261,18 @@ def chunk_at_nfe(policy: OneStepFlowPolicy, observation: dict, nfe: int) -> Call
     return run
 
 
+def acting_and_idle(policy: OneStepFlowPolicy) -> tuple[str, str]:
+    """The keys of `ditx_calls_per_chunk` for the model a chunk must call and the one it must not."""
+    return ("ema", "student") if policy.config.use_ema_for_inference else ("student", "ema")
+
+
+def machine_on(device: torch.device) -> dict:
+    """`machine_info()` with the timed device named (the GPU's name on CUDA)."""
+    machine = machine_info()
+    machine["device"] = torch.cuda.get_device_name(device) if device.type == "cuda" else device.type
+    return machine
+
+
 def ditx_calls_per_chunk(policy: OneStepFlowPolicy, observation: dict, nfe: int) -> dict[str, int]:
     counts, remove = install_ditx_counter(policy)
     try:
@@ -352,8 +364,7 @@ def run_latency(
     features = observation_features()
     observation = random_observation(features, 1, N_OBS_STEPS, torch.Generator().manual_seed(seed))
     observation = {key: value.to(device) for key, value in observation.items()}
-    machine = machine_info()
-    machine["device"] = torch.cuda.get_device_name(device) if device.type == "cuda" else device.type
+    machine = machine_on(device)
     result: dict = {
         "machine": machine,
         "mode": "quick" if quick else "full",
@@ -387,7 +398,7 @@ def run_latency(
         }
         for nfe in nfes:
             calls = ditx_calls_per_chunk(policy, observation, nfe)
-            acting, idle = ("ema", "student") if policy.config.use_ema_for_inference else ("student", "ema")
+            acting, idle = acting_and_idle(policy)
             entry["ditx_calls"][str(nfe)] = calls
             if calls[acting] != nfe or calls[idle] != 0:
                 ditx_ok = False
@@ -546,10 +557,9 @@ def run_camera_latency(
     observation = {key: value.to(device) for key, value in observation.items()}
     # ACT reads the current observation only (no time axis).
     act_observation = {key: value[:, -1] for key, value in observation.items()}
-    machine = machine_info()
-    machine["device"] = torch.cuda.get_device_name(device) if device.type == "cuda" else device.type
+    machine = machine_on(device)
 
-    acting, idle = ("ema", "student") if onestep.config.use_ema_for_inference else ("student", "ema")
+    acting, idle = acting_and_idle(onestep)
     ditx_calls = {str(n): ditx_calls_per_chunk(onestep, observation, n) for n in CAMERA_NFES}
     ditx_ok = all(calls[acting] == int(n) and calls[idle] == 0 for n, calls in ditx_calls.items())
 
