@@ -104,7 +104,9 @@ def _add_bench_parser(subparsers) -> None:
     s.add_argument(
         "--resume",
         action="store_true",
-        help="keep the evaluations in --out/results.json and reuse finished lerobot-train runs of the same command",
+        help="keep the evaluations in --out/results.json and continue or reuse lerobot-train runs of the same "
+        "command (the same methods' flags, --steps, --batch-size, --seeds and --eval-at); a run started with "
+        "another command is trained anew and the old one moved aside to <run>.<timestamp>, never deleted",
     )
     s.add_argument(
         "--eval-at",

@@ -434,7 +434,7 @@ def test_winning_diffusion_trains_and_evaluates_with_both_samplers(tmp_path):
     assert config["normalization_mapping"]["ENV"] == "MIN_MAX"
 
 
-def test_resumed_benchmark_reuses_finished_runs_and_evaluations(monkeypatch, tmp_path):
+def test_resumed_benchmark_reuses_finished_runs_and_evaluations(monkeypatch, tmp_path, capsys):
     import lerobot_onestep.sim.benchmark as benchmark
 
     calls = {"train": [], "eval": []}
@@ -474,11 +474,19 @@ def test_resumed_benchmark_reuses_finished_runs_and_evaluations(monkeypatch, tmp
     assert calls == {"train": [("onestep_flow", 5, False)], "eval": [("push-v3", 1, 2)]}
     assert [r["method"] for r in rows] == ["fm10", "fm1", "onestep_flow"]
 
-    # Another command line (here: more steps) is a different run: trained again, not reused.
+    # Another command line (here: more steps) is a different run: trained again, not reused, and the
+    # previous run (checkpoints and log) is moved aside, not deleted.
     (tmp_path / "results.json").unlink()
     calls = {"train": [], "eval": []}
+    train_dir = tmp_path / "train" / "push-v3"
+    before = (train_dir / "fm.log").read_text()
     benchmark.run_success_benchmark(["push-v3"], ["fm1"], tmp_path, resume=True, **{**kwargs, "steps": 6})
     assert calls["train"] == [("fm", 6, False)]
+    kept = [p for p in train_dir.iterdir() if p.name.startswith("fm.") and p.is_dir()]
+    assert len(kept) == 1, sorted(p.name for p in train_dir.iterdir())
+    assert (kept[0] / "checkpoints" / "000005" / "pretrained_model" / "config.json").exists()
+    assert kept[0].with_name(kept[0].name + ".log").read_text() == before
+    assert "trained anew; the previous run is kept at" in capsys.readouterr().out
 
 
 def write_fake_run(benchmark, data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume, seed):

@@ -69,6 +69,19 @@ def _same_run(
     return training(log.read_text().splitlines()[0]) == training(" ".join(command))
 
 
+def _replace_run(run_dir: Path, keep: bool) -> None:
+    """Make room at `run_dir` for a run trained from step 0: with `keep` (a resumed benchmark, where a run
+    found there was started with another command line) the previous run is moved aside and the new place
+    printed, otherwise it is deleted."""
+    kept = _fresh_dir(run_dir, keep=keep)
+    if keep and kept is not None:
+        print(
+            f"{run_dir} was started with another lerobot-train command line, so it is trained anew; the "
+            f"previous run is kept at {kept} (and its .log).",
+            flush=True,
+        )
+
+
 def _fresh_dir(path: Path, keep: bool = False) -> Path | None:
     """Make room at `path` for a new lerobot-train run (which refuses an existing output_dir).
 
@@ -236,7 +249,10 @@ def run_success_benchmark(
 
     With `resume`, the evaluations already in `out`/results.json are kept and not rerun, and a run whose
     lerobot-train was started with the same command line continues from its last checkpoint (or is
-    not trained at all when it has the checkpoint an evaluation needs). `seeds` are lerobot-train's training
+    not trained at all when it has the checkpoint an evaluation needs); a run there that was started with
+    another command line (other flags, steps, batch size, or `eval_at` and so the checkpoint interval) is
+    trained anew, and the previous one is moved aside to `<run>.<timestamp>` (see `_fresh_dir`), never
+    deleted. Without `resume` every run starts afresh in its place. `seeds` are lerobot-train's training
     seeds (its `--seed`: initial weights, data order and training noise): every method is trained once per
     seed on the same demonstrations and evaluated on the same episodes; each row records its `seed`, and
     the run of a seed other than DEFAULT_TRAIN_SEED lives in `<run>-seed<S>` (the default seed's keeps the
@@ -332,7 +348,7 @@ def run_success_benchmark(
                 teacher = runs[(spec["teacher"], seed)] if spec["teacher"] is not None else None
                 if teacher is not None and (last_checkpoint_step(teacher["dir"]) or 0) < steps:
                     if not teacher["continuing"]:
-                        _fresh_dir(teacher["dir"])
+                        _replace_run(teacher["dir"], keep=resume)
                     print(f"[{task}] training the teacher {teacher['dir'].name} to step {steps} ...", flush=True)
                     train_policy(
                         data_root, teacher["dir"], teacher["flags"], steps=steps, batch_size=batch_size,
@@ -340,7 +356,7 @@ def run_success_benchmark(
                     )
                     teacher["continuing"] = True
                 if not spec["continuing"]:
-                    _fresh_dir(spec["dir"])
+                    _replace_run(spec["dir"], keep=resume)
                 print(f"[{task}] training {spec['dir'].name} ({names}) to step {step} of {steps} ...", flush=True)
                 t = time.perf_counter()
                 checkpoint = train_policy(
