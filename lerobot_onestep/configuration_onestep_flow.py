@@ -20,6 +20,21 @@ CONSISTENCY_TARGETS = ("rcaf", "maniflow", "meanflow")
 POINT_CLOUD_ENCODERS = ("dp3",)
 NONFINITE_ACTION_MODES = ("raise", "hold")
 SCHEDULER_TYPES = ("cosine", "wsd")
+# The paper's recipe in the fields where this plugin offers departures from it: the objective of Algorithm 4
+# with RCAF as written (Eq. 6-8) and the cosine learning-rate decay. Every named recipe (the bench's
+# methods, `bench.recipes`, `OneStepFlowConfig.paper_preset()`) spells it out from here, so that it keeps
+# its meaning whatever the defaults. As lerobot-train flags: `--policy.rcaf_anchor=data
+# --policy.rcaf_form=residual --policy.rcaf_tail=span --policy.recursive_steps=2
+# --policy.rcaf_query_fraction=0 --policy.consistency_loss=l2 --policy.scheduler_type=cosine`.
+PAPER_OBJECTIVE = {
+    "rcaf_anchor": "data",
+    "rcaf_form": "residual",
+    "rcaf_tail": "span",
+    "recursive_steps": 2,
+    "rcaf_query_fraction": 0.0,
+    "consistency_loss": "l2",
+    "scheduler_type": "cosine",
+}
 
 
 @PreTrainedConfig.register_subclass("onestep_flow")
@@ -29,7 +44,8 @@ class OneStepFlowConfig(PreTrainedConfig):
 
     Defaults are the paper's (appendix, "Detailed hyperparameters", RoboTwin column) except the
     learning-rate schedule, "wsd" instead of a cosine decay (see `scheduler_type`: a measured departure;
-    `--policy.scheduler_type=cosine` restores the paper's). They describe a
+    `--policy.scheduler_type=cosine` restores the paper's; `OneStepFlowConfig.paper_preset()` is the paper's
+    objective and schedule whatever the defaults, `PAPER_OBJECTIVE` its fields). They describe a
     DiTX of about 180M parameters (plus 11M per ResNet-18) that takes tens of seconds a training step
     on a CPU at batch 64; for CPU work use the named preset `OneStepFlowConfig.cpu_preset()` or the
     flags `--policy.n_layers=4 --policy.dim_model=256 --policy.n_heads=4`.
@@ -281,6 +297,15 @@ class OneStepFlowConfig(PreTrainedConfig):
     def cpu_preset(cls, **overrides) -> OneStepFlowConfig:
         """A CPU-sized model (4 layers, 4 heads, 256 wide) with the paper's objective unchanged."""
         values = {"n_layers": 4, "n_heads": 4, "dim_model": 256, "device": "cpu"}
+        values.update(overrides)
+        return cls(**values)
+
+    @classmethod
+    def paper_preset(cls, **overrides) -> OneStepFlowConfig:
+        """The paper's objective and schedule (`PAPER_OBJECTIVE`), whatever the defaults: RCAF with the data
+        anchor, the residual form, a span-conditioned 2-step tail, squared error, no query coverage, and
+        the cosine decay; `overrides` on top."""
+        values = dict(PAPER_OBJECTIVE)
         values.update(overrides)
         return cls(**values)
 

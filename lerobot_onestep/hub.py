@@ -143,9 +143,7 @@ The policy follows the preprint *{PAPER_TITLE}* ({", ".join(PAPER_AUTHORS)}). A 
 trained so that a single Euler step from Gaussian noise gives the whole action chunk. Each batch is split
 into a flow part and a consistency part, with an EMA copy of the network as teacher:
 
-- **RCAF** (Recursive Consistent Action Flow): the span-conditioned velocity is trained towards a target
-  built by the teacher from a long-span prediction, an anchor step along the straight-line velocity and an
-  N-step recursive tail, with a clamped residual correction.
+- **RCAF** (Recursive Consistent Action Flow): {_rcaf_description(config)}
 - **DTFC** (Dual-Timestep Frequency Consistency): a focal, timestep-masked DCT-II spectral consistency
   between the velocities at two timesteps of the same path keeps high-frequency motion detail.
 - **CFM** (Contrastive Flow Matching): flow matching plus a margin hinge pushing each prediction away
@@ -155,13 +153,51 @@ into a flow part and a consistency part, with an EMA copy of the network as teac
 """
 
 
+def _rcaf_description(config: OneStepFlowConfig) -> str:
+    """What this checkpoint's consistency part regressed onto, in the model card's words."""
+    loss = (
+        "regressed with absolute error (`consistency_loss=l1`, not in the paper)"
+        if config.consistency_loss == "l1"
+        else "regressed with squared error (the paper's Eq. 6)"
+    )
+    if config.consistency_target == "meanflow":
+        return (
+            "here replaced by MeanFlow's average-velocity identity (`consistency_target=meanflow`, not in the "
+            "paper), with its adaptively weighted squared error."
+        )
+    if config.consistency_target == "maniflow":
+        return f"here replaced by ManiFlow's consistency-flow target (`consistency_target=maniflow`), {loss}."
+    recipe = (config.rcaf_anchor, config.rcaf_form, config.rcaf_tail)
+    if recipe == ("data", "residual", "span"):
+        target = (
+            "the span-conditioned velocity is trained towards the paper's target, built by the teacher from a "
+            "long-span prediction, an anchor step along the straight-line velocity and an "
+            f"{config.recursive_steps}-step recursive tail, with a clamped residual correction"
+        )
+    elif recipe == ("model", "direct", "instantaneous"):
+        target = (
+            "in its distillation form (the distillation recipe, a departure from the paper): the span-conditioned "
+            f"velocity is trained towards {config.recursive_steps + 1} Euler steps of the teacher's own "
+            "instantaneous velocity over the span (an anchor step and the recursive tail), so that the one-step "
+            "map distills the flow part's multi-step sampler"
+        )
+    else:
+        target = (
+            "the span-conditioned velocity is trained towards the teacher's target with "
+            f"`rcaf_anchor={config.rcaf_anchor}`, `rcaf_form={config.rcaf_form}`, `rcaf_tail={config.rcaf_tail}` "
+            f"and {config.recursive_steps} recursive steps"
+        )
+    return f"{target}, {loss}."
+
+
 def _configuration_section(config: OneStepFlowConfig) -> str:
     # (config field, the paper's symbol or "") for the fields that define the model and the objective.
     fields = [
         ("n_obs_steps", ""), ("horizon", "H"), ("n_action_steps", ""), ("num_inference_steps", "NFE"),
         ("use_ema_for_inference", ""), ("use_rcaf", ""), ("use_dtfc", ""), ("use_cfm", ""),
         ("consistency_target", ""), ("flow_batch_ratio", "r_flow"), ("dt_min", ""), ("anchor_ratio", "rho"),
-        ("recursive_steps", "N"), ("residual_clamp", "gamma"), ("freq_weight", "lambda_freq"),
+        ("recursive_steps", "N"), ("rcaf_anchor", ""), ("rcaf_form", ""), ("rcaf_tail", ""),
+        ("rcaf_query_fraction", ""), ("consistency_loss", ""), ("residual_clamp", "gamma"), ("freq_weight", "lambda_freq"),
         ("freq_warmup_steps", "E_warmup"), ("focal_alpha", "alpha"), ("mask_sigma", "sigma"),
         ("cfm_margin", "m"), ("cfm_weight", "lambda_CFM"), ("ema_decay", "beta"),
     ]

@@ -10,6 +10,7 @@ import pytest
 from lerobot.configs import PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_onestep import OneStepFlowConfig
+from lerobot_onestep.configuration_onestep_flow import PAPER_OBJECTIVE
 from lerobot_onestep.errors import OneStepFlowConfigError
 
 
@@ -54,6 +55,18 @@ def test_defaults_are_the_papers():
     assert cfg.get_optimizer_preset().lr == 5e-5
     assert type(cfg.get_optimizer_preset()).__name__ == "AdamWConfig"
     assert cfg.get_scheduler_preset().peak_lr == cfg.optimizer_lr
+
+
+def test_paper_preset_is_the_papers_objective_and_schedule():
+    paper = OneStepFlowConfig.paper_preset()
+    assert (paper.rcaf_anchor, paper.rcaf_form, paper.rcaf_tail, paper.recursive_steps) == ("data", "residual", "span", 2)
+    assert (paper.rcaf_query_fraction, paper.consistency_loss, paper.scheduler_type) == (0.0, "l2", "cosine")
+    assert (paper.anchor_ratio, paper.residual_clamp, paper.flow_batch_ratio) == (0.2, 5.0, 0.75)
+    assert type(paper.get_scheduler_preset()).__name__ == "CosineDecayWithWarmupSchedulerConfig"
+    # The defaults depart from it in the schedule only (so far); overrides still apply.
+    default = OneStepFlowConfig()
+    assert {f for f in PAPER_OBJECTIVE if getattr(default, f) != getattr(paper, f)} == {"scheduler_type"}
+    assert OneStepFlowConfig.paper_preset(n_layers=2).n_layers == 2
 
 
 def test_cpu_preset_changes_size_only():

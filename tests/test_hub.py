@@ -30,6 +30,7 @@ from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
 from lerobot_onestep import OneStepFlowConfig, hub
+from lerobot_onestep.configuration_onestep_flow import PAPER_OBJECTIVE
 from lerobot_onestep.modeling_onestep_flow import OneStepFlowPolicy
 
 from conftest import ACTION_DIM, STATE_DIM, TINY_MODEL, write_dataset
@@ -233,6 +234,26 @@ def test_card_benchmark_figures_come_from_arguments_only_and_the_card_says_where
     # The checkout's docs/bench_results are not embedded (a wheel has none): the card says where they are.
     assert (Path(hub.__file__).parents[1] / "docs" / "bench_results").is_dir()
     assert hub.REFERENCE_FIGURES in text and "docs/benchmarks.md" in text
+
+
+def _method_part(config: OneStepFlowConfig) -> str:
+    text = hub.make_model_card(config, "user/data").text
+    return text[text.index("## Method") : text.index("## Training data")]
+
+
+def test_card_describes_the_consistency_target_and_loss_the_checkpoint_was_trained_with():
+    paper = _method_part(small_config(**PAPER_OBJECTIVE))
+    assert "long-span prediction" in paper and "2-step recursive tail" in paper and "squared error" in paper
+    distill = _method_part(small_config(
+        rcaf_anchor="model", rcaf_form="direct", rcaf_tail="instantaneous", recursive_steps=9, consistency_loss="l1"
+    ))
+    assert "distillation form" in distill and "10 Euler steps" in distill and "absolute error" in distill
+    assert "long-span prediction" not in distill
+    other = _method_part(small_config(rcaf_anchor="model", rcaf_form="direct", rcaf_tail="span"))
+    assert "`rcaf_anchor=model`, `rcaf_form=direct`, `rcaf_tail=span`" in other
+    assert "MeanFlow" in _method_part(small_config(consistency_target="meanflow"))
+    # The configuration table names the recipe's fields with their values.
+    assert "| `consistency_loss` | l1 |" in hub.make_model_card(small_config(consistency_loss="l1"), "user/data").text
 
 
 def test_card_is_built_offline_without_validation(monkeypatch):

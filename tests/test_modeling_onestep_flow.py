@@ -9,6 +9,7 @@ from safetensors.torch import load_file
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_onestep import OneStepFlowConfig
+from lerobot_onestep.configuration_onestep_flow import PAPER_OBJECTIVE
 from lerobot_onestep import losses
 from lerobot_onestep.modeling_onestep_flow import OneStepFlowPolicy
 
@@ -192,18 +193,27 @@ def test_ema_without_warmup_uses_constant_decay(features):
 # ========= training =========
 
 
-def test_forward_returns_loss_and_diagnostics_and_leaves_batch_unchanged(features):
-    policy = make_policy(features).train()
+# The distillation recipe's fields (tests/test_cli checks the bench method's flags against the same names).
+DISTILL = {"rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_tail": "instantaneous", "recursive_steps": 9,
+           "rcaf_query_fraction": 0.25}
+
+
+@pytest.mark.parametrize("objective", ["distill", "paper"])
+def test_forward_returns_loss_and_diagnostics_and_leaves_batch_unchanged(features, objective):
+    policy = make_policy(features, **(PAPER_OBJECTIVE if objective == "paper" else DISTILL)).train()
     batch = make_batch()
     snapshot = {k: v.clone() for k, v in batch.items()}
     loss, info = policy.forward(batch)
     assert loss.ndim == 0 and torch.isfinite(loss)
     assert set(batch) == set(snapshot) and all(torch.equal(batch[k], snapshot[k]) for k in batch)
     expected = {
-        "loss_flow", "loss_dtfc", "dtfc_alpha_curr", "loss_rcaf", "rcaf_xi_max", "rcaf_xi_clamped_frac",
-        "cfm_l_neg_mean", "cfm_hinge_active_frac", "spec_rel_err_low", "spec_rel_err_high", "loss_total",
+        "loss_flow", "loss_dtfc", "dtfc_alpha_curr", "loss_rcaf", "cfm_l_neg_mean", "cfm_hinge_active_frac",
+        "spec_rel_err_low", "spec_rel_err_high", "loss_total", "rcaf_target_rms",
     }
-    assert expected <= set(info) and all(isinstance(v, float) for v in info.values())
+    # The paper's residual form logs its correction xi; the distillation recipe's direct form has none, and
+    # logs how far the teacher's velocity is from the sample's instead.
+    recipe = {"rcaf_xi_max", "rcaf_xi_clamped_frac"} if objective == "paper" else {"rcaf_anchor_gap_rms"}
+    assert expected | recipe <= set(info) and all(isinstance(v, float) for v in info.values())
     loss.backward()
     assert all(p.grad is None for p in policy.ema_model.parameters())
 
@@ -574,7 +584,7 @@ def test_query_fraction_puts_the_consistency_part_at_the_inference_query(feature
     at_query = _captured_rcaf_calls(make_policy(features, rcaf_query_fraction=1.0), monkeypatch)
     assert torch.equal(at_query["t_start"], torch.zeros_like(at_query["t_start"]))
     assert torch.equal(at_query["span"], torch.ones_like(at_query["span"]))
-    paper = _captured_rcaf_calls(make_policy(features), monkeypatch)
+    paper = _captured_rcaf_calls(make_policy(features, **PAPER_OBJECTIVE), monkeypatch)
     assert not bool((paper["span"] == 1.0).any())
 
 
@@ -585,14 +595,18 @@ def test_flowmap_recipe_reaches_the_target_and_logs_its_diagnostics(features, mo
     info = call["info"]
     assert {"rcaf_anchor_gap_rms", "rcaf_target_rms", "loss_rcaf"} <= set(info)
     assert "rcaf_xi_max" not in info  # the direct form has no residual
-    paper = _captured_rcaf_calls(make_policy(features), monkeypatch)["info"]
+    paper = _captured_rcaf_calls(make_policy(features, **PAPER_OBJECTIVE), monkeypatch)["info"]
     assert {"rcaf_xi_max", "rcaf_xi_clamped_frac"} <= set(paper) and "rcaf_anchor_gap_rms" not in paper
 
 
 def test_instantaneous_tail_reaches_the_target(features, monkeypatch):
     call = _captured_rcaf_calls(make_policy(features, rcaf_anchor="model", rcaf_tail="instantaneous"), monkeypatch)
     assert call["tail"] == "instantaneous"
-    assert _captured_rcaf_calls(make_policy(features), monkeypatch)["tail"] == "span"
+    assert _captured_rcaf_calls(make_policy(features, **PAPER_OBJECTIVE), monkeypatch)["tail"] == "span"
+    distill = _captured_rcaf_calls(make_policy(features, **DISTILL), monkeypatch)
+    assert (distill["tail"], distill["anchor"], distill["form"], distill["recursive_steps"]) == (
+        "instantaneous", "model", "direct", 9
+    )
 
 
 def test_scheduled_anchor_weight_follows_the_optimizer_step(features, monkeypatch):

@@ -31,6 +31,7 @@ import torch
 
 from lerobot.utils.constants import ACTION, OBS_STATE
 
+from ..configuration_onestep_flow import PAPER_OBJECTIVE
 from ..modeling_onestep_flow import OneStepFlowPolicy
 from . import machine_info, make_config, param_count, vector_features, write_json
 
@@ -144,7 +145,10 @@ def run_diagnostics(
     overrides = {**DIAGNOSTICS_MODEL, **(model or {})}
     if lr is not None:
         overrides["optimizer_lr"] = lr
-    config = make_config(overrides, features, horizon=HORIZON, freq_warmup_steps=max(1, round(0.2 * steps)))
+    # The paper's objective and schedule (the figure is the paper's), whatever the config's defaults.
+    config = make_config(
+        {**PAPER_OBJECTIVE, **overrides}, features, horizon=HORIZON, freq_warmup_steps=max(1, round(0.2 * steps))
+    )
     torch.manual_seed(seed)
     policy = OneStepFlowPolicy(config).train()
     optimizer = config.get_optimizer_preset().build(policy.get_optim_params())

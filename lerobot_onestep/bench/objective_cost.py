@@ -28,6 +28,7 @@ import torch
 
 from lerobot.utils.constants import ACTION
 
+from ..configuration_onestep_flow import PAPER_OBJECTIVE
 from ..modeling_onestep_flow import OneStepFlowPolicy
 from . import (
     SizeSpec,
@@ -42,14 +43,17 @@ from . import (
 )
 
 PLAIN_FLOW = {"use_rcaf": False, "use_dtfc": False, "use_cfm": False}
+# "full": the paper's objective (Algorithm 4 with RCAF as written), whatever the config's defaults.
+FULL_OBJECTIVE = dict(PAPER_OBJECTIVE)
 # Other recipes timed beside the full objective and plain flow matching (`--recipes`): config overrides.
 RECIPES = {
     # The full objective with MeanFlow's target: one jvp through the teacher instead of RCAF's 3 calls.
-    "meanflow": {"consistency_target": "meanflow"},
-    # The distillation recipe: 1 + 9 instantaneous teacher calls on the consistency part.
+    "meanflow": {**FULL_OBJECTIVE, "consistency_target": "meanflow"},
+    # The distillation recipe: 1 + 9 instantaneous teacher calls on the consistency part (with absolute
+    # error, `consistency_loss=l1`, it costs the same).
     "distill": {
-        "rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_query_fraction": 0.25, "rcaf_tail": "instantaneous",
-        "recursive_steps": 9,
+        **FULL_OBJECTIVE, "rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_query_fraction": 0.25,
+        "rcaf_tail": "instantaneous", "recursive_steps": 9,
     },
 }
 TARGET_RATIO = 2.0
@@ -204,7 +208,7 @@ def run_objective_cost(
     unknown = [name for name in recipes if name not in RECIPES]
     if unknown:
         raise ValueError(f"Unknown recipes {unknown}; expected names from {sorted(RECIPES)}.")
-    variant_switches = {"full": {}, "plain": PLAIN_FLOW, **{name: RECIPES[name] for name in recipes}}
+    variant_switches = {"full": FULL_OBJECTIVE, "plain": PLAIN_FLOW, **{name: RECIPES[name] for name in recipes}}
     features = vector_features(STATE_DIM, ACTION_DIM, image_shape=IMAGE_SHAPE if image else None)
     result = {
         "machine": machine_info(),

@@ -22,27 +22,24 @@ import torch
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from ..configuration_onestep_flow import OneStepFlowConfig
+from ..configuration_onestep_flow import PAPER_OBJECTIVE, OneStepFlowConfig
 from ..modeling_onestep_flow import OneStepFlowPolicy
 
+# The paper's objective (the quick screen has no learning-rate schedule), which every recipe below departs
+# from by the fields it names, so that each keeps its meaning whatever the config's defaults.
+PAPER = {k: v for k, v in PAPER_OBJECTIVE.items() if k != "scheduler_type"}
+FLOWMAP = {**PAPER, "rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_query_fraction": 0.25}
+# The flow-map recipe with an instantaneous tail: distill the flow part's own 10-step Euler sampler.
+DISTILL = {**FLOWMAP, "rcaf_tail": "instantaneous", "recursive_steps": 9}
 RECIPES: dict[str, dict] = {
-    "paper": {},
-    "model_residual": {"rcaf_anchor": "model"},
-    "model_direct": {"rcaf_anchor": "model", "rcaf_form": "direct"},
-    "flowmap": {"rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_query_fraction": 0.25},
-    "flowmap_shared_noise_cfm": {
-        "rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_query_fraction": 0.25, "cfm_negatives": "shared_noise",
-    },
-    # The flow-map recipe with an instantaneous tail: distill the flow part's own 10-step Euler sampler.
-    "distill": {
-        "rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_query_fraction": 0.25, "rcaf_tail": "instantaneous",
-        "recursive_steps": 9,
-    },
+    "paper": PAPER,
+    "model_residual": {**PAPER, "rcaf_anchor": "model"},
+    "model_direct": {**PAPER, "rcaf_anchor": "model", "rcaf_form": "direct"},
+    "flowmap": FLOWMAP,
+    "flowmap_shared_noise_cfm": {**FLOWMAP, "cfm_negatives": "shared_noise"},
+    "distill": DISTILL,
     # The distillation recipe regressed with absolute instead of squared error (`consistency_loss`).
-    "distill_l1": {
-        "rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_query_fraction": 0.25, "rcaf_tail": "instantaneous",
-        "recursive_steps": 9, "consistency_loss": "l1",
-    },
+    "distill_l1": {**DISTILL, "consistency_loss": "l1"},
     # MeanFlow's average-velocity identity, with the sample's x1 - x0 (MeanFlow, MP1) or the EMA teacher's
     # v(x, t, 0) as the instantaneous velocity, and the flow-map recipe's query coverage.
     "meanflow_data": {"consistency_target": "meanflow", "meanflow_velocity": "data", "rcaf_query_fraction": 0.25},

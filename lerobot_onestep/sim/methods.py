@@ -8,6 +8,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from ..configuration_onestep_flow import PAPER_OBJECTIVE
 from .train import CPU_MODEL_FLAGS
 
 # Model sizes of a benchmark: onestep_flow's DiTX and a LeRobot diffusion U-Net of about the same
@@ -26,25 +27,28 @@ SIZES = {
     "curve": (("--policy.n_layers=2", "--policy.dim_model=64", "--policy.n_heads=4"), "[20,40,80]"),
 }
 ONESTEP_FLAGS = ("--policy.type=onestep_flow", *CPU_MODEL_FLAGS)
-# The paper's RCAF target and its cosine learning-rate schedule, named explicitly so that the row keeps its
-# meaning whatever the defaults.
-PAPER_RCAF_FLAGS = (
-    "--policy.rcaf_anchor=data",
-    "--policy.rcaf_form=residual",
-    "--policy.rcaf_query_fraction=0.0",
-    "--policy.scheduler_type=cosine",
-)
+# The paper's RCAF target, loss and cosine learning-rate schedule (`PAPER_OBJECTIVE`), named explicitly so
+# that the row keeps its meaning whatever the defaults.
+PAPER_RCAF_FLAGS = tuple(f"--policy.{key}={value}" for key, value in PAPER_OBJECTIVE.items())
 # The flow-map recipe (docs/method.md, "Where we depart from the paper"): the anchor step along the
 # teacher's own instantaneous velocity, the unit-gain direct form, and a quarter of the consistency part
-# at the inference query (t_s, dt) = (0, 1).
+# at the inference query (t_s, dt) = (0, 1); the paper's span-conditioned 2-step tail and squared error.
 FLOWMAP_RCAF_FLAGS = (
     "--policy.rcaf_anchor=model",
     "--policy.rcaf_form=direct",
     "--policy.rcaf_query_fraction=0.25",
+    "--policy.rcaf_tail=span",
+    "--policy.recursive_steps=2",
+    "--policy.consistency_loss=l2",
 )
 # The distillation recipe: the flow-map recipe with an instantaneous recursive tail of 9 steps, so the
-# one-step target is 10 Euler steps of the flow part's own velocity field (what fm10 samples).
-DISTILL_RCAF_FLAGS = (*FLOWMAP_RCAF_FLAGS, "--policy.rcaf_tail=instantaneous", "--policy.recursive_steps=9")
+# one-step target is 10 Euler steps of the flow part's own velocity field (what fm10 samples); squared
+# error (`_l1` names the absolute error).
+DISTILL_RCAF_FLAGS = (
+    *(f for f in FLOWMAP_RCAF_FLAGS if not f.startswith(("--policy.rcaf_tail=", "--policy.recursive_steps="))),
+    "--policy.rcaf_tail=instantaneous",
+    "--policy.recursive_steps=9",
+)
 # MeanFlow's target (`losses.meanflow_target`) on the consistency part, with the flow-map recipe's query
 # coverage; the instantaneous velocity and the loss weight are named so that the row keeps its meaning.
 MEANFLOW_FLAGS = (
@@ -121,7 +125,8 @@ SHORT_RUN_LR = 2e-4
 # runs; a short run uses ten times that, below onestep_flow's SHORT_RUN_LR, which it reaches after a warm-up.
 ACT_SHORT_RUN_LR = 1e-4
 METHOD_HELP = (
-    "onestep_flow (the config's defaults, 1 NFE), onestep_flow_paper (the paper's RCAF target), "
+    "onestep_flow (the config's defaults, 1 NFE), onestep_flow_paper (the paper's objective and schedule, "
+    "whatever the defaults), "
     "onestep_flow_flowmap (model anchor, direct form, query coverage), onestep_flow_distill (the same with an "
     "instantaneous 9-step tail: distills the flow part's 10-step Euler sampler; onestep_flow_distill_qNN puts "
     "NN% of the consistency part at the query point instead of 25%; _wNNN warms its target up from x1 - x0 over "
@@ -130,8 +135,8 @@ METHOD_HELP = (
     "its frozen teacher and initial weights; its steps count the student's only), onestep_flow_meanflow (MeanFlow's "
     "average-velocity target, the EMA teacher's instantaneous velocity, query coverage; onestep_flow_meanflow_data "
     "with the sample's x1 - x0 instead, as MeanFlow and MP1), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
-    "consistency target, 1 NFE), +rcaf / +dtfc / +cfm (plain FM plus one switch, 1 NFE), -rcaf / -dtfc / "
-    "-cfm (the full objective less one switch, 1 NFE), diffusion_ddimN "
+    "consistency target, 1 NFE), +rcaf / +dtfc / +cfm (plain FM plus one of the paper's terms, 1 NFE), -rcaf / "
+    "-dtfc / -cfm (the paper's objective less one switch, 1 NFE), diffusion_ddimN "
     "(LeRobot diffusion matched to onestep_flow's size, N DDIM steps: the latency baseline), diffusion_win_ddimN / "
     "diffusion_win_ddpmN (LeRobot diffusion sized to succeed, U-Net 128/256/512, N DDIM or DDPM steps; "
     "diffusion_winW_* for W/2W/4W), act (LeRobot ACT at onestep_flow's size and chunking 16/8, one forward "
@@ -191,7 +196,7 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         if match.group(2) is not None:
             flags = (*flags, f"--policy.consistency_warmup_steps={int(match.group(2))}")
         if match.group(3):
-            flags = (*flags, "--policy.consistency_loss=l1")
+            flags = (*(f for f in flags if not f.startswith("--policy.consistency_loss=")), "--policy.consistency_loss=l1")
     elif match := re.fullmatch(r"onestep_flow_meanflow(_data)?", base):
         run, flags, nfe = base, (*ONESTEP_FLAGS, *MEANFLOW_FLAGS), 1
         if match.group(1):
@@ -207,6 +212,7 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         flags = (
             *ONESTEP_FLAGS,
             "--policy.consistency_target=maniflow",
+            "--policy.consistency_loss=l2",
             "--policy.use_dtfc=false",
             "--policy.use_cfm=false",
         )
@@ -214,11 +220,13 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
     elif base in ABLATION_SWITCHES:
         switch = ABLATION_SWITCHES[base]
         run = f"fm{base}"
-        flags = (*ONESTEP_FLAGS, *(f for f in PLAIN_FM_FLAGS if switch not in f), f"--policy.{switch}=true")
+        flags = (
+            *ONESTEP_FLAGS, *PAPER_RCAF_FLAGS, *(f for f in PLAIN_FM_FLAGS if switch not in f), f"--policy.{switch}=true"
+        )
         nfe = 1
     elif base.startswith("-") and "+" + base[1:] in ABLATION_SWITCHES:
         switch = ABLATION_SWITCHES["+" + base[1:]]
-        run, flags, nfe = f"onestep_flow{base}", (*ONESTEP_FLAGS, f"--policy.{switch}=false"), 1
+        run, flags, nfe = f"onestep_flow{base}", (*ONESTEP_FLAGS, *PAPER_RCAF_FLAGS, f"--policy.{switch}=false"), 1
     elif match := re.fullmatch(r"diffusion_ddim(\d+)", base):
         run, flags, nfe = "diffusion_ddim", DIFFUSION_FLAGS, int(match.group(1))
     elif match := re.fullmatch(r"diffusion_win(\d*)_(ddim|ddpm)(\d+)", base):
