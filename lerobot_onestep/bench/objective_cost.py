@@ -30,6 +30,7 @@ from lerobot.utils.constants import ACTION
 
 from ..configuration_onestep_flow import PAPER_OBJECTIVE
 from ..modeling_onestep_flow import OneStepFlowPolicy
+from .recipes import DISTILL
 from . import (
     SizeSpec,
     machine_info,
@@ -49,12 +50,9 @@ FULL_OBJECTIVE = dict(PAPER_OBJECTIVE)
 RECIPES = {
     # The full objective with MeanFlow's target: one jvp through the teacher instead of RCAF's 3 calls.
     "meanflow": {**FULL_OBJECTIVE, "consistency_target": "meanflow"},
-    # The distillation recipe: 1 + 9 instantaneous teacher calls on the consistency part (with absolute
-    # error, `consistency_loss=l1`, it costs the same).
-    "distill": {
-        **FULL_OBJECTIVE, "rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_query_fraction": 0.25,
-        "rcaf_tail": "instantaneous", "recursive_steps": 9,
-    },
+    # The distillation recipe (`bench.recipes.DISTILL`): 1 + 9 instantaneous teacher calls on the consistency
+    # part (with absolute error, `consistency_loss=l1`, it costs the same).
+    "distill": {**FULL_OBJECTIVE, **DISTILL},
 }
 TARGET_RATIO = 2.0
 STATE_DIM, ACTION_DIM, IMAGE_SHAPE = 39, 4, (3, 84, 84)
