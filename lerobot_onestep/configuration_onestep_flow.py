@@ -35,6 +35,30 @@ PAPER_OBJECTIVE = {
     "consistency_loss": "l2",
     "scheduler_type": "cosine",
 }
+# The departures from the paper's RCAF target that the benchmark names (docs/method.md, "Where we depart from
+# the paper"), in the fields of `PAPER_OBJECTIVE` less the schedule (they train on the config's): every bench
+# method, `bench.recipes` and the tests build them from here. The flow-map recipe: the anchor step along the
+# teacher's own instantaneous velocity, the unit-gain direct form, and a quarter of the consistency part at the
+# inference query (t_s, dt) = (0, 1); the paper's span-conditioned 2-step tail and squared error.
+FLOWMAP_OBJECTIVE = {
+    "rcaf_anchor": "model",
+    "rcaf_form": "direct",
+    "rcaf_tail": "span",
+    "recursive_steps": 2,
+    "rcaf_query_fraction": 0.25,
+    "consistency_loss": "l2",
+}
+# The distillation recipe: the flow-map recipe with an instantaneous 9-step tail, so that the one-step target
+# is 10 Euler steps of the flow part's own velocity field (what fm10 samples).
+DISTILL_OBJECTIVE = {**FLOWMAP_OBJECTIVE, "rcaf_tail": "instantaneous", "recursive_steps": 9}
+# MeanFlow's average-velocity target (`losses.meanflow_target`, not in the paper) with the EMA teacher's
+# instantaneous velocity, MeanFlow's adaptive loss weight and the flow-map recipe's query coverage.
+MEANFLOW_OBJECTIVE = {
+    "consistency_target": "meanflow",
+    "meanflow_velocity": "model",
+    "meanflow_loss_power": 1.0,
+    "rcaf_query_fraction": 0.25,
+}
 
 
 @PreTrainedConfig.register_subclass("onestep_flow")

@@ -652,3 +652,30 @@ def test_two_stage_method_trains_its_fm_teacher_first_and_points_the_student_at_
     assert [(name, stop) for name, stop, _ in calls] == [
         ("fm", 10), ("fm", 20), ("onestep_flow_2stage", 10), ("onestep_flow_2stage", 20)
     ]
+
+
+@pytest.mark.parametrize(
+    ("method", "recipe"),
+    [
+        ("onestep_flow_paper", "PAPER_OBJECTIVE"),
+        ("onestep_flow_flowmap", "FLOWMAP_OBJECTIVE"),
+        ("onestep_flow_distill", "DISTILL_OBJECTIVE"),
+        ("onestep_flow_meanflow", "MEANFLOW_OBJECTIVE"),
+        ("onestep_flow_2stage", "DISTILL_OBJECTIVE"),
+    ],
+)
+def test_named_recipe_methods_train_exactly_the_config_modules_recipe(method, recipe):
+    """A bench method's flags, parsed by draccus as lerobot-train parses them, set the recipe's fields to its values."""
+    import draccus
+
+    from lerobot_onestep import configuration_onestep_flow as configuration
+
+    fields = getattr(configuration, recipe)
+    flags = [f"--{flag.removeprefix('--policy.')}" for flag in resolve_method(method, "curve").train_flags
+             if flag.startswith("--policy.") and flag.removeprefix("--policy.").partition("=")[0] in fields]
+    assert len(flags) == len(fields)
+    parsed = draccus.parse(config_class=configuration.OneStepFlowConfig, args=flags)
+    assert {key: getattr(parsed, key) for key in fields} == fields
+    # Each recipe departs from the paper in the paper's own fields, or in MeanFlow's.
+    if recipe != "MEANFLOW_OBJECTIVE":
+        assert set(fields) <= set(configuration.PAPER_OBJECTIVE)

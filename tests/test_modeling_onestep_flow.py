@@ -9,7 +9,7 @@ from safetensors.torch import load_file
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_onestep import OneStepFlowConfig
-from lerobot_onestep.configuration_onestep_flow import PAPER_OBJECTIVE
+from lerobot_onestep.configuration_onestep_flow import DISTILL_OBJECTIVE, PAPER_OBJECTIVE
 from lerobot_onestep import losses
 from lerobot_onestep.modeling_onestep_flow import OneStepFlowPolicy
 
@@ -193,14 +193,10 @@ def test_ema_without_warmup_uses_constant_decay(features):
 # ========= training =========
 
 
-# The distillation recipe's fields (tests/test_cli checks the bench method's flags against the same names).
-DISTILL = {"rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_tail": "instantaneous", "recursive_steps": 9,
-           "rcaf_query_fraction": 0.25}
-
 
 @pytest.mark.parametrize("objective", ["distill", "paper"])
 def test_forward_returns_loss_and_diagnostics_and_leaves_batch_unchanged(features, objective):
-    policy = make_policy(features, **(PAPER_OBJECTIVE if objective == "paper" else DISTILL)).train()
+    policy = make_policy(features, **(PAPER_OBJECTIVE if objective == "paper" else DISTILL_OBJECTIVE)).train()
     batch = make_batch()
     snapshot = {k: v.clone() for k, v in batch.items()}
     loss, info = policy.forward(batch)
@@ -603,7 +599,7 @@ def test_instantaneous_tail_reaches_the_target(features, monkeypatch):
     call = _captured_rcaf_calls(make_policy(features, rcaf_anchor="model", rcaf_tail="instantaneous"), monkeypatch)
     assert call["tail"] == "instantaneous"
     assert _captured_rcaf_calls(make_policy(features, **PAPER_OBJECTIVE), monkeypatch)["tail"] == "span"
-    distill = _captured_rcaf_calls(make_policy(features, **DISTILL), monkeypatch)
+    distill = _captured_rcaf_calls(make_policy(features, **DISTILL_OBJECTIVE), monkeypatch)
     assert (distill["tail"], distill["anchor"], distill["form"], distill["recursive_steps"]) == (
         "instantaneous", "model", "direct", 9
     )

@@ -9,12 +9,12 @@ import torch
 from safetensors.torch import load_file
 
 from lerobot_onestep import OneStepFlowConfig
+from lerobot_onestep.configuration_onestep_flow import DISTILL_OBJECTIVE
 from lerobot_onestep.modeling_onestep_flow import OneStepFlowPolicy
 
 from conftest import TINY_MODEL, make_batch
 
 PLAIN_FM = {"use_rcaf": False, "use_dtfc": False, "use_cfm": False}
-DISTILL = {"rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_tail": "instantaneous", "recursive_steps": 9}
 
 
 def save_teacher(folder, features, seed=0, **overrides):
@@ -30,7 +30,7 @@ def save_teacher(folder, features, seed=0, **overrides):
 
 def student(features, teacher_dir, seed=1, **overrides):
     torch.manual_seed(seed)
-    config = OneStepFlowConfig(**features, **{**TINY_MODEL, **DISTILL, "teacher_path": str(teacher_dir), **overrides})
+    config = OneStepFlowConfig(**features, **{**TINY_MODEL, **DISTILL_OBJECTIVE, "teacher_path": str(teacher_dir), **overrides})
     return OneStepFlowPolicy(config).train()
 
 
@@ -119,7 +119,7 @@ def test_a_teacher_trained_on_other_statistics_is_refused(state_features, tmp_pa
     for processor in make_pre_post_processors(teacher.config, dataset_stats=stats):
         processor.save_pretrained(tmp_path / "fm")
     torch.manual_seed(1)
-    config = OneStepFlowConfig(**state_features, **{**TINY_MODEL, **DISTILL, "teacher_path": str(tmp_path / "fm")})
+    config = OneStepFlowConfig(**state_features, **{**TINY_MODEL, **DISTILL_OBJECTIVE, "teacher_path": str(tmp_path / "fm")})
     same = OneStepFlowPolicy(config, dataset_stats=stats).train()
     same.forward(make_batch(with_image=False))
     other = {**stats, "action": {"min": -2 * torch.ones(2), "max": torch.ones(2)}}

@@ -28,9 +28,8 @@ import torch
 
 from lerobot.utils.constants import ACTION
 
-from ..configuration_onestep_flow import PAPER_OBJECTIVE
+from ..configuration_onestep_flow import DISTILL_OBJECTIVE, PAPER_OBJECTIVE
 from ..modeling_onestep_flow import OneStepFlowPolicy
-from .recipes import DISTILL
 from . import (
     SizeSpec,
     machine_info,
@@ -50,9 +49,9 @@ FULL_OBJECTIVE = dict(PAPER_OBJECTIVE)
 RECIPES = {
     # The full objective with MeanFlow's target: one jvp through the teacher instead of RCAF's 3 calls.
     "meanflow": {**FULL_OBJECTIVE, "consistency_target": "meanflow"},
-    # The distillation recipe (`bench.recipes.DISTILL`): 1 + 9 instantaneous teacher calls on the consistency
+    # The distillation recipe (`DISTILL_OBJECTIVE`): 1 + 9 instantaneous teacher calls on the consistency
     # part (with absolute error, `consistency_loss=l1`, it costs the same).
-    "distill": {**FULL_OBJECTIVE, **DISTILL},
+    "distill": {**FULL_OBJECTIVE, **DISTILL_OBJECTIVE},
 }
 TARGET_RATIO = 2.0
 STATE_DIM, ACTION_DIM, IMAGE_SHAPE = 39, 4, (3, 84, 84)

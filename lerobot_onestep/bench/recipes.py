@@ -22,15 +22,21 @@ import torch
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from ..configuration_onestep_flow import PAPER_OBJECTIVE, OneStepFlowConfig
+from ..configuration_onestep_flow import (
+    DISTILL_OBJECTIVE,
+    FLOWMAP_OBJECTIVE,
+    MEANFLOW_OBJECTIVE,
+    PAPER_OBJECTIVE,
+    OneStepFlowConfig,
+)
 from ..modeling_onestep_flow import OneStepFlowPolicy
 
 # The paper's objective (the quick screen has no learning-rate schedule), which every recipe below departs
 # from by the fields it names, so that each keeps its meaning whatever the config's defaults.
 PAPER = {k: v for k, v in PAPER_OBJECTIVE.items() if k != "scheduler_type"}
-FLOWMAP = {**PAPER, "rcaf_anchor": "model", "rcaf_form": "direct", "rcaf_query_fraction": 0.25}
+FLOWMAP = {**PAPER, **FLOWMAP_OBJECTIVE}
 # The flow-map recipe with an instantaneous tail: distill the flow part's own 10-step Euler sampler.
-DISTILL = {**FLOWMAP, "rcaf_tail": "instantaneous", "recursive_steps": 9}
+DISTILL = {**PAPER, **DISTILL_OBJECTIVE}
 RECIPES: dict[str, dict] = {
     "paper": PAPER,
     "model_residual": {**PAPER, "rcaf_anchor": "model"},
@@ -42,8 +48,8 @@ RECIPES: dict[str, dict] = {
     "distill_l1": {**DISTILL, "consistency_loss": "l1"},
     # MeanFlow's average-velocity identity, with the sample's x1 - x0 (MeanFlow, MP1) or the EMA teacher's
     # v(x, t, 0) as the instantaneous velocity, and the flow-map recipe's query coverage.
-    "meanflow_data": {"consistency_target": "meanflow", "meanflow_velocity": "data", "rcaf_query_fraction": 0.25},
-    "meanflow_model": {"consistency_target": "meanflow", "meanflow_velocity": "model", "rcaf_query_fraction": 0.25},
+    "meanflow_data": {**MEANFLOW_OBJECTIVE, "meanflow_velocity": "data"},
+    "meanflow_model": MEANFLOW_OBJECTIVE,
     "flow_matching": {"use_rcaf": False, "use_dtfc": False, "use_cfm": False},
 }
 HORIZON, ACTION_DIM, STATE_DIM = 16, 2, 4

@@ -8,7 +8,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from ..configuration_onestep_flow import PAPER_OBJECTIVE
+from ..configuration_onestep_flow import DISTILL_OBJECTIVE, FLOWMAP_OBJECTIVE, MEANFLOW_OBJECTIVE, PAPER_OBJECTIVE
 from .train import CPU_MODEL_FLAGS
 
 # Model sizes of a benchmark: onestep_flow's DiTX and a LeRobot diffusion U-Net of about the same
@@ -27,36 +27,21 @@ SIZES = {
     "curve": (("--policy.n_layers=2", "--policy.dim_model=64", "--policy.n_heads=4"), "[20,40,80]"),
 }
 ONESTEP_FLAGS = ("--policy.type=onestep_flow", *CPU_MODEL_FLAGS)
-# The paper's RCAF target, loss and cosine learning-rate schedule (`PAPER_OBJECTIVE`), named explicitly so
-# that the row keeps its meaning whatever the defaults.
-PAPER_RCAF_FLAGS = tuple(f"--policy.{key}={value}" for key, value in PAPER_OBJECTIVE.items())
-# The flow-map recipe (docs/method.md, "Where we depart from the paper"): the anchor step along the
-# teacher's own instantaneous velocity, the unit-gain direct form, and a quarter of the consistency part
-# at the inference query (t_s, dt) = (0, 1); the paper's span-conditioned 2-step tail and squared error.
-FLOWMAP_RCAF_FLAGS = (
-    "--policy.rcaf_anchor=model",
-    "--policy.rcaf_form=direct",
-    "--policy.rcaf_query_fraction=0.25",
-    "--policy.rcaf_tail=span",
-    "--policy.recursive_steps=2",
-    "--policy.consistency_loss=l2",
-)
-# The distillation recipe: the flow-map recipe with an instantaneous recursive tail of 9 steps, so the
-# one-step target is 10 Euler steps of the flow part's own velocity field (what fm10 samples); squared
-# error (`_l1` names the absolute error).
-DISTILL_RCAF_FLAGS = (
-    *(f for f in FLOWMAP_RCAF_FLAGS if not f.startswith(("--policy.rcaf_tail=", "--policy.recursive_steps="))),
-    "--policy.rcaf_tail=instantaneous",
-    "--policy.recursive_steps=9",
-)
-# MeanFlow's target (`losses.meanflow_target`) on the consistency part, with the flow-map recipe's query
-# coverage; the instantaneous velocity and the loss weight are named so that the row keeps its meaning.
-MEANFLOW_FLAGS = (
-    "--policy.consistency_target=meanflow",
-    "--policy.meanflow_velocity=model",
-    "--policy.meanflow_loss_power=1.0",
-    "--policy.rcaf_query_fraction=0.25",
-)
+
+
+def policy_flags(fields: dict) -> tuple[str, ...]:
+    """lerobot-train flags `--policy.<field>=<value>` setting each config field of `fields`."""
+    return tuple(f"--policy.{key}={value}" for key, value in fields.items())
+
+
+# The named recipes of the config module, as flags, so that each row keeps its meaning whatever the defaults:
+# the paper's RCAF target, loss and cosine schedule (`PAPER_OBJECTIVE`); the flow-map and distillation
+# recipes (`FLOWMAP_OBJECTIVE`, `DISTILL_OBJECTIVE`; `_l1` names the distillation recipe with absolute error);
+# MeanFlow's target (`MEANFLOW_OBJECTIVE`). The last three train on the config's schedule.
+PAPER_RCAF_FLAGS = policy_flags(PAPER_OBJECTIVE)
+FLOWMAP_RCAF_FLAGS = policy_flags(FLOWMAP_OBJECTIVE)
+DISTILL_RCAF_FLAGS = policy_flags(DISTILL_OBJECTIVE)
+MEANFLOW_FLAGS = policy_flags(MEANFLOW_OBJECTIVE)
 # All three switches off: plain conditional flow matching over the whole batch (paper Eq. 3).
 PLAIN_FM_FLAGS = ("--policy.use_rcaf=false", "--policy.use_dtfc=false", "--policy.use_cfm=false")
 ABLATION_SWITCHES = {"+rcaf": "use_rcaf", "+dtfc": "use_dtfc", "+cfm": "use_cfm"}
