@@ -131,6 +131,15 @@ class OneStepFlowConfig(PreTrainedConfig):
             rather than the student's.
         on_nonfinite_action: What `select_action` does when the network outputs NaN/inf: "raise" a
             RuntimeError, or "hold" the last finite action and log an error.
+        noise_refresh: How much of each chunk's starting noise `select_action` draws afresh (not in the
+            paper, whose every chunk starts from new noise: 1.0, the default). Within an episode (between two
+            `reset()` calls) chunk k starts from x0_k = sqrt(1 - r) x0_{k-1} + sqrt(r) eps_k, eps_k ~ N(0, I):
+            still a standard normal, correlated with the previous chunk's noise by sqrt(1 - r). 0 keeps one
+            noise for the whole episode, so that where the demonstrations split into routes the policy keeps
+            choosing the same one instead of re-deciding at every chunk; `reset()` draws a new noise, so
+            episodes still spread over the routes. It changes acting only (not training, not
+            `predict_action_chunk` or `sample_chunk`), so it can be set on any checkpoint at evaluation:
+            `--policy.noise_refresh=0`.
         ema_decay: Decay beta of the EMA teacher. Paper: 0.9999.
         ema_warmup: Ramp the decay as min(ema_decay, (1 + n) / (10 + n)) over optimizer steps n (the
             rule of diffusers' EMAModel), so that a short run's EMA is not stuck at initialisation.
@@ -269,6 +278,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     num_inference_steps: int = 1
     use_ema_for_inference: bool = True
     on_nonfinite_action: str = "raise"
+    noise_refresh: float = 1.0
 
     # EMA teacher.
     ema_decay: float = 0.9999
@@ -427,6 +437,7 @@ class OneStepFlowConfig(PreTrainedConfig):
             "an integer >= 1",
         )
         check("on_nonfinite_action", self.on_nonfinite_action in NONFINITE_ACTION_MODES, f"one of {NONFINITE_ACTION_MODES}")
+        check("noise_refresh", is_real(self.noise_refresh) and 0 <= self.noise_refresh <= 1, "a number in [0, 1]")
         check("ema_decay", is_real(self.ema_decay) and 0 <= self.ema_decay < 1, "a number in [0, 1)")
         check("consistency_target", self.consistency_target in CONSISTENCY_TARGETS, f"one of {CONSISTENCY_TARGETS}")
         check("flow_batch_ratio", is_real(self.flow_batch_ratio) and 0 < self.flow_batch_ratio < 1, "a number in (0, 1)")

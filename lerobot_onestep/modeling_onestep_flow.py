@@ -195,6 +195,8 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         self._obs_queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self.model.encoder.input_keys}
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
         self._last_action: Tensor | None = None
+        # The noise the last chunk started from (`noise_refresh`), per env of the batch; None after a reset.
+        self._chunk_noise: Tensor | None = None
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -390,6 +392,14 @@ class OneStepFlowPolicy(PreTrainedPolicy):
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """One action (B, action_dim) per call; the network runs once every `n_action_steps` calls."""
         frame = self._observation_window(batch, reject_unknown=True)  # validates; each (B, n_obs, ...)
+        started = {len(queue[-1]) for queue in self._obs_queues.values() if queue}
+        batch_size = next(iter(frame.values())).shape[0]
+        if started and batch_size not in started:
+            raise ValueError(
+                f"select_action got a batch of {batch_size} observations, but this episode started with "
+                f"{started.pop()}; call policy.reset() when the number of environments changes (the policy "
+                "keeps each env's observation history and queued actions across calls)."
+            )
         for key, value in frame.items():
             queue = self._obs_queues[key]
             latest = value[:, -1]
@@ -398,6 +408,8 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             queue.append(latest)
         if len(self._action_queue) == 0:
             window = {key: torch.stack(list(queue), dim=1) for key, queue in self._obs_queues.items()}
+            if noise is None and self.config.noise_refresh < 1:
+                noise = self._next_chunk_noise(next(iter(window.values())).shape[0])
             chunk = self.predict_action_chunk(window, noise=noise)
             if not torch.isfinite(chunk).all():
                 chunk = self._handle_nonfinite(chunk)
@@ -405,6 +417,19 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         action = self._action_queue.popleft()
         self._last_action = action
         return action
+
+    def _next_chunk_noise(self, batch_size: int) -> Tensor:
+        """The starting noise of the next chunk under `noise_refresh` r: fresh after a reset, else
+        sqrt(1 - r) times the last chunk's plus sqrt(r) times a fresh draw (a standard normal either way)."""
+        param = next(self._acting_model().parameters())
+        shape = (batch_size, self.config.horizon, self.config.action_feature.shape[0])
+        fresh = torch.randn(shape, device=param.device, dtype=param.dtype)
+        previous = self._chunk_noise
+        if previous is not None:
+            r = self.config.noise_refresh
+            fresh = (1 - r) ** 0.5 * previous + r**0.5 * fresh
+        self._chunk_noise = fresh
+        return fresh
 
     def _handle_nonfinite(self, chunk: Tensor) -> Tensor:
         message = "onestep_flow produced a non-finite action chunk (NaN or inf)"
