@@ -131,6 +131,13 @@ class OneStepFlowConfig(PreTrainedConfig):
             rather than the student's.
         on_nonfinite_action: What `select_action` does when the network outputs NaN/inf: "raise" a
             RuntimeError, or "hold" the last finite action and log an error.
+        noise_scale: Standard deviation of the starting noise x0 when acting (not in the paper, whose x0 is a
+            standard normal: 1.0, the default). Below 1 the chunks concentrate on the cores of the demonstrated
+            behaviours: fewer blends between routes and fewer of the one-step map's poor tail draws, at the
+            cost of the spread over routes (0 acts deterministically, one route per observation, as ACT does
+            with its latent at zero). An inference setting only, applied to any checkpoint at evaluation
+            (`--policy.noise_scale=0.5`); explicit `noise=` arguments are used as given. docs/benchmarks.md
+            ("Inference noise") has what it did to success and route shares.
         noise_refresh: How much of each chunk's starting noise `select_action` draws afresh (not in the
             paper, whose every chunk starts from new noise: 1.0, the default). Within an episode (between two
             `reset()` calls) chunk k starts from x0_k = sqrt(1 - r) x0_{k-1} + sqrt(r) eps_k, eps_k ~ N(0, I):
@@ -278,6 +285,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     num_inference_steps: int = 1
     use_ema_for_inference: bool = True
     on_nonfinite_action: str = "raise"
+    noise_scale: float = 1.0
     noise_refresh: float = 1.0
 
     # EMA teacher.
@@ -437,6 +445,7 @@ class OneStepFlowConfig(PreTrainedConfig):
             "an integer >= 1",
         )
         check("on_nonfinite_action", self.on_nonfinite_action in NONFINITE_ACTION_MODES, f"one of {NONFINITE_ACTION_MODES}")
+        check("noise_scale", is_real(self.noise_scale) and self.noise_scale >= 0, "a number >= 0")
         check("noise_refresh", is_real(self.noise_refresh) and 0 <= self.noise_refresh <= 1, "a number in [0, 1]")
         check("ema_decay", is_real(self.ema_decay) and 0 <= self.ema_decay < 1, "a number in [0, 1)")
         check("consistency_target", self.consistency_target in CONSISTENCY_TARGETS, f"one of {CONSISTENCY_TARGETS}")

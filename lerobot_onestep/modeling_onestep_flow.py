@@ -365,7 +365,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         b = cond.shape[0]
         shape = (b, self.config.horizon, self.config.action_feature.shape[0])
         if noise is None:
-            x = torch.randn(shape, device=cond.device, dtype=cond.dtype)
+            x = self.config.noise_scale * torch.randn(shape, device=cond.device, dtype=cond.dtype)
         else:
             if tuple(noise.shape) != shape:
                 raise ValueError(f"noise has shape {tuple(noise.shape)}; expected {shape}.")
@@ -420,10 +420,11 @@ class OneStepFlowPolicy(PreTrainedPolicy):
 
     def _next_chunk_noise(self, batch_size: int) -> Tensor:
         """The starting noise of the next chunk under `noise_refresh` r: fresh after a reset, else
-        sqrt(1 - r) times the last chunk's plus sqrt(r) times a fresh draw (a standard normal either way)."""
+        sqrt(1 - r) times the last chunk's plus sqrt(r) times a fresh draw (either way a normal of standard
+        deviation `noise_scale`)."""
         param = next(self._acting_model().parameters())
         shape = (batch_size, self.config.horizon, self.config.action_feature.shape[0])
-        fresh = torch.randn(shape, device=param.device, dtype=param.dtype)
+        fresh = self.config.noise_scale * torch.randn(shape, device=param.device, dtype=param.dtype)
         previous = self._chunk_noise
         if previous is not None:
             r = self.config.noise_refresh

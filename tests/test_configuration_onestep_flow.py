@@ -117,6 +117,8 @@ def test_delta_indices():
         ("pretrained_backbone_weights", "imagenet"),
         ("crop_shape", (0, 10)),
         ("on_nonfinite_action", "ignore"),
+        ("noise_scale", -0.1),
+        ("noise_scale", float("inf")),
         ("noise_refresh", -0.1),
         ("noise_refresh", 1.5),
         ("noise_refresh", float("nan")),

@@ -165,6 +165,21 @@ def test_select_action_refuses_a_changed_batch_without_reset(features, noise_ref
     assert policy.select_action(single_frame(3)).shape == (3, ACTION_DIM)
 
 
+def test_noise_scale_scales_the_drawn_starting_noise_and_zero_acts_deterministically(features):
+    frame = single_frame(2)
+    half = make_policy(features, noise_scale=0.5).eval()
+    randomise_heads(half)
+    torch.manual_seed(3)
+    drawn = half.predict_action_chunk(frame)
+    torch.manual_seed(3)
+    expected = half.predict_action_chunk(frame, noise=0.5 * torch.randn(2, half.config.horizon, ACTION_DIM))
+    torch.testing.assert_close(drawn, expected)
+    half.config.noise_scale = 0.0
+    zero = torch.zeros(2, half.config.horizon, ACTION_DIM)
+    torch.testing.assert_close(half.predict_action_chunk(frame), half.predict_action_chunk(frame, noise=zero))
+    torch.testing.assert_close(half.select_action(frame), half.predict_action_chunk(frame, noise=zero)[:, 0])
+
+
 def test_same_noise_gives_same_actions(features):
     policy = make_policy(features).eval()
     randomise_heads(policy)
