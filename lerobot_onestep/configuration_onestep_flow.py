@@ -132,21 +132,11 @@ class OneStepFlowConfig(PreTrainedConfig):
         on_nonfinite_action: What `select_action` does when the network outputs NaN/inf: "raise" a
             RuntimeError, or "hold" the last finite action and log an error.
         noise_scale: Standard deviation of the starting noise x0 when acting (not in the paper, whose x0 is a
-            standard normal: 1.0, the default). Below 1 the chunks concentrate on the cores of the demonstrated
-            behaviours: fewer blends between routes and fewer of the one-step map's poor tail draws, at the
-            cost of the spread over routes (0 acts deterministically, one route per observation, as ACT does
-            with its latent at zero). An inference setting only, applied to any checkpoint at evaluation
-            (`--policy.noise_scale=0.5`); explicit `noise=` arguments are used as given. docs/benchmarks.md
-            ("Inference noise") has what it did to success and route shares.
-        noise_refresh: How much of each chunk's starting noise `select_action` draws afresh (not in the
-            paper, whose every chunk starts from new noise: 1.0, the default). Within an episode (between two
-            `reset()` calls) chunk k starts from x0_k = sqrt(1 - r) x0_{k-1} + sqrt(r) eps_k, eps_k ~ N(0, I):
-            still a standard normal, correlated with the previous chunk's noise by sqrt(1 - r). 0 keeps one
-            noise for the whole episode, so that where the demonstrations split into routes the policy keeps
-            choosing the same one instead of re-deciding at every chunk; `reset()` draws a new noise, so
-            episodes still spread over the routes. It changes acting only (not training, not
-            `predict_action_chunk` or `sample_chunk`), so it can be set on any checkpoint at evaluation:
-            `--policy.noise_refresh=0`.
+            standard normal: 1.0, the default). 0 acts deterministically, one chunk per observation (as ACT
+            does with its latent at zero): on multimodal demonstrations that is one route for every episode.
+            Scales between 0 and 1 move x0 towards where a one-step map splits between routes and gave more
+            blends, not fewer (docs/benchmarks.md, "Inference noise"). An inference setting only, for any
+            checkpoint (`--policy.noise_scale=0`); an explicit `noise=` argument is used as given.
         ema_decay: Decay beta of the EMA teacher. Paper: 0.9999.
         ema_warmup: Ramp the decay as min(ema_decay, (1 + n) / (10 + n)) over optimizer steps n (the
             rule of diffusers' EMAModel), so that a short run's EMA is not stuck at initialisation.
@@ -286,7 +276,6 @@ class OneStepFlowConfig(PreTrainedConfig):
     use_ema_for_inference: bool = True
     on_nonfinite_action: str = "raise"
     noise_scale: float = 1.0
-    noise_refresh: float = 1.0
 
     # EMA teacher.
     ema_decay: float = 0.9999
@@ -446,7 +435,6 @@ class OneStepFlowConfig(PreTrainedConfig):
         )
         check("on_nonfinite_action", self.on_nonfinite_action in NONFINITE_ACTION_MODES, f"one of {NONFINITE_ACTION_MODES}")
         check("noise_scale", is_real(self.noise_scale) and self.noise_scale >= 0, "a number >= 0")
-        check("noise_refresh", is_real(self.noise_refresh) and 0 <= self.noise_refresh <= 1, "a number in [0, 1]")
         check("ema_decay", is_real(self.ema_decay) and 0 <= self.ema_decay < 1, "a number in [0, 1)")
         check("consistency_target", self.consistency_target in CONSISTENCY_TARGETS, f"one of {CONSISTENCY_TARGETS}")
         check("flow_batch_ratio", is_real(self.flow_batch_ratio) and 0 < self.flow_batch_ratio < 1, "a number in (0, 1)")

@@ -195,8 +195,6 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         self._obs_queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self.model.encoder.input_keys}
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
         self._last_action: Tensor | None = None
-        # The noise the last chunk started from (`noise_refresh`), per env of the batch; None after a reset.
-        self._chunk_noise: Tensor | None = None
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -408,8 +406,6 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             queue.append(latest)
         if len(self._action_queue) == 0:
             window = {key: torch.stack(list(queue), dim=1) for key, queue in self._obs_queues.items()}
-            if noise is None and self.config.noise_refresh < 1:
-                noise = self._next_chunk_noise(next(iter(window.values())).shape[0])
             chunk = self.predict_action_chunk(window, noise=noise)
             if not torch.isfinite(chunk).all():
                 chunk = self._handle_nonfinite(chunk)
@@ -417,20 +413,6 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         action = self._action_queue.popleft()
         self._last_action = action
         return action
-
-    def _next_chunk_noise(self, batch_size: int) -> Tensor:
-        """The starting noise of the next chunk under `noise_refresh` r: fresh after a reset, else
-        sqrt(1 - r) times the last chunk's plus sqrt(r) times a fresh draw (either way a normal of standard
-        deviation `noise_scale`)."""
-        param = next(self._acting_model().parameters())
-        shape = (batch_size, self.config.horizon, self.config.action_feature.shape[0])
-        fresh = self.config.noise_scale * torch.randn(shape, device=param.device, dtype=param.dtype)
-        previous = self._chunk_noise
-        if previous is not None:
-            r = self.config.noise_refresh
-            fresh = (1 - r) ** 0.5 * previous + r**0.5 * fresh
-        self._chunk_noise = fresh
-        return fresh
 
     def _handle_nonfinite(self, chunk: Tensor) -> Tensor:
         message = "onestep_flow produced a non-finite action chunk (NaN or inf)"

@@ -112,52 +112,8 @@ def test_select_action_uses_observation_history(features):
     torch.testing.assert_close(windows[1][:, 1], f1["observation.state"])
 
 
-def _chunk_noises(policy, frames: int, batch: int = 2) -> list[torch.Tensor]:
-    """The starting noise of every chunk `select_action` generates over `frames` calls."""
-    noises = []
-    sample_chunk = policy.sample_chunk
-
-    def record(window, noise=None, num_steps=None):
-        chunk = sample_chunk(window, noise=noise, num_steps=num_steps)
-        noises.append(None if noise is None else noise.clone())
-        return chunk
-
-    policy.sample_chunk = record
-    for k in range(frames):
-        policy.select_action(single_frame(batch, seed=k))
-    return noises
-
-
-def test_noise_refresh_one_draws_every_chunk_afresh(features):
-    policy = make_policy(features, n_action_steps=2).eval()
-    assert policy.config.noise_refresh == 1.0
-    # The paper's behaviour: no noise is carried, sample_chunk draws its own for each chunk.
-    assert _chunk_noises(policy, 6) == [None, None, None]
-
-
-def test_noise_refresh_zero_keeps_one_noise_per_episode_and_reset_draws_a_new_one(features):
-    policy = make_policy(features, n_action_steps=2, noise_refresh=0.0).eval()
-    first = _chunk_noises(policy, 6)
-    assert len(first) == 3 and first[0].shape == (2, policy.config.horizon, ACTION_DIM)
-    assert all(torch.equal(n, first[0]) for n in first)
-    assert not torch.equal(first[0][0], first[0][1])  # each env of the batch has its own
-    policy.reset()
-    second = _chunk_noises(policy, 2)
-    assert not torch.equal(second[0], first[0])
-
-
-def test_noise_refresh_mixes_the_last_noise_with_a_fresh_draw_and_stays_standard_normal(features):
-    torch.manual_seed(0)
-    policy = make_policy(features, n_action_steps=1, noise_refresh=0.36).eval()
-    noises = _chunk_noises(policy, 2, batch=512)
-    a, b = noises[0].flatten(), noises[1].flatten()
-    assert abs(b.std().item() - 1) < 0.02 and abs(b.mean().item()) < 0.02
-    assert abs(torch.corrcoef(torch.stack([a, b]))[0, 1].item() - 0.8) < 0.02  # sqrt(1 - 0.36)
-
-
-@pytest.mark.parametrize("noise_refresh", [1.0, 0.0])
-def test_select_action_refuses_a_changed_batch_without_reset(features, noise_refresh):
-    policy = make_policy(features, n_action_steps=1, noise_refresh=noise_refresh).eval()
+def test_select_action_refuses_a_changed_batch_without_reset(features):
+    policy = make_policy(features, n_action_steps=1).eval()
     policy.select_action(single_frame(2))
     with pytest.raises(ValueError, match=r"policy.reset\(\)"):
         policy.select_action(single_frame(3))
