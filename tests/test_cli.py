@@ -679,3 +679,17 @@ def test_named_recipe_methods_train_exactly_the_config_modules_recipe(method, re
     # Each recipe departs from the paper in the paper's own fields, or in MeanFlow's.
     if recipe != "MEANFLOW_OBJECTIVE":
         assert set(fields) <= set(configuration.PAPER_OBJECTIVE)
+
+
+def test_tilde_suffix_evaluates_the_same_run_with_a_scaled_acting_noise():
+    plain, zero = resolve_method("onestep_flow_distill_w500_l1"), resolve_method("onestep_flow_distill_w500_l1~0")
+    assert (zero.run, zero.train_flags, zero.num_inference_steps) == (plain.run, plain.train_flags, 1)
+    assert dict(zero.eval_config) == {"noise_scale": 0.0} and plain.eval_config == ()
+    ten = resolve_method("fm10~0.5")
+    assert (ten.run, ten.num_inference_steps, dict(ten.eval_config)) == ("fm", 10, {"noise_scale": 0.5})
+    assert resolve_method("onestep_flow~0.25@10").num_inference_steps == 10
+    for bad, message in [("act~0", "not an onestep_flow method"), ("diffusion_ddim10~0", "not an onestep_flow method"),
+                         ("onestep_flow~x", "noise scale >= 0"), ("onestep_flow~-1", "noise scale >= 0"),
+                         ("onestep_flow~nan", "noise scale >= 0")]:
+        with pytest.raises(ValueError, match=message):
+            resolve_method(bad)

@@ -5,6 +5,7 @@ Kept free of heavy imports so that the CLI can list and validate methods instant
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 
@@ -125,7 +126,8 @@ METHOD_HELP = (
     "(LeRobot diffusion matched to onestep_flow's size, N DDIM steps: the latency baseline), diffusion_win_ddimN / "
     "diffusion_win_ddpmN (LeRobot diffusion sized to succeed, U-Net 128/256/512, N DDIM or DDPM steps; "
     "diffusion_winW_* for W/2W/4W), act (LeRobot ACT at onestep_flow's size and chunking 16/8, one forward "
-    "pass), act_default (the same with ACT's chunking 100/100); append @N to evaluate at N NFE instead"
+    "pass), act_default (the same with ACT's chunking 100/100); append @N to evaluate at N NFE instead; ~S (onestep_flow methods) evaluates the same run with its acting noise scaled by S "
+    "(noise_scale, e.g. onestep_flow~0 acts deterministically), before any @N"
 )
 
 
@@ -159,11 +161,19 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
     if size not in SIZES:
         raise ValueError(f"Unknown model size {size!r}; expected one of {sorted(SIZES)}.")
     base, at, nfe_text = name.strip().partition("@")
+    base, tilde, scale_text = base.partition("~")
     unsized: tuple[str, ...] = ()  # flags that stay the same at every size
     eval_config: tuple[tuple[str, object], ...] = ()
     teacher = None
     if at and not nfe_text.isdigit():
         raise ValueError(f"Method {name!r}: the part after '@' must be a number of inference steps.")
+    if tilde:
+        try:
+            noise_scale = float(scale_text)
+        except ValueError:
+            noise_scale = float("nan")
+        if not (math.isfinite(noise_scale) and noise_scale >= 0):
+            raise ValueError(f"Method {name!r}: the part after '~' must be a noise scale >= 0 (noise_scale); got {scale_text!r}.")
     if base == "onestep_flow":
         run, flags, nfe = "onestep_flow", ONESTEP_FLAGS, 1
     elif base == "onestep_flow_paper":
@@ -244,6 +254,10 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         raise ValueError(f"Method {name!r}: the number of inference steps must be >= 1; got {nfe}.")
     if base in ("act", "act_default") and nfe != 1:
         raise ValueError(f"Method {name!r}: ACT decodes a chunk in one forward pass; expected 1 NFE, got {nfe}.")
+    if tilde:
+        if "--policy.type=onestep_flow" not in flags:
+            raise ValueError(f"Method {name!r}: '~' sets onestep_flow's noise_scale; {base!r} is not an onestep_flow method.")
+        eval_config = (*eval_config, ("noise_scale", noise_scale))
     return Method(
         name=name.strip(), run=run, train_flags=tuple(flags), num_inference_steps=nfe, eval_config=eval_config,
         teacher=teacher,
