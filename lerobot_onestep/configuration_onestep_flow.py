@@ -25,7 +25,8 @@ SCHEDULER_TYPES = ("cosine", "wsd")
 # methods, `bench.recipes`, `OneStepFlowConfig.paper_preset()`) spells it out from here, so that it keeps
 # its meaning whatever the defaults. As lerobot-train flags: `--policy.rcaf_anchor=data
 # --policy.rcaf_form=residual --policy.rcaf_tail=span --policy.recursive_steps=2
-# --policy.rcaf_query_fraction=0 --policy.consistency_loss=l2 --policy.scheduler_type=cosine`.
+# --policy.rcaf_query_fraction=0 --policy.consistency_loss=l2 --policy.consistency_warmup_steps=0
+# --policy.scheduler_type=cosine`.
 PAPER_OBJECTIVE = {
     "rcaf_anchor": "data",
     "rcaf_form": "residual",
@@ -33,6 +34,7 @@ PAPER_OBJECTIVE = {
     "recursive_steps": 2,
     "rcaf_query_fraction": 0.0,
     "consistency_loss": "l2",
+    "consistency_warmup_steps": 0,
     "scheduler_type": "cosine",
 }
 # The departures from the paper's RCAF target that the benchmark names (docs/method.md, "Where we depart from
@@ -47,6 +49,7 @@ FLOWMAP_OBJECTIVE = {
     "recursive_steps": 2,
     "rcaf_query_fraction": 0.25,
     "consistency_loss": "l2",
+    "consistency_warmup_steps": 0,
 }
 # The distillation recipe: the flow-map recipe with an instantaneous 9-step tail, so that the one-step target
 # is 10 Euler steps of the flow part's own velocity field (what fm10 samples).
@@ -55,6 +58,7 @@ DISTILL_OBJECTIVE = {**FLOWMAP_OBJECTIVE, "rcaf_tail": "instantaneous", "recursi
 # instantaneous velocity, MeanFlow's adaptive loss weight and the flow-map recipe's query coverage.
 MEANFLOW_OBJECTIVE = {
     "consistency_target": "meanflow",
+    "consistency_loss": "l2",
     "meanflow_velocity": "model",
     "meanflow_loss_power": 1.0,
     "rcaf_query_fraction": 0.25,

@@ -197,7 +197,8 @@ def _configuration_section(config: OneStepFlowConfig) -> str:
         ("use_ema_for_inference", ""), ("use_rcaf", ""), ("use_dtfc", ""), ("use_cfm", ""),
         ("consistency_target", ""), ("flow_batch_ratio", "r_flow"), ("dt_min", ""), ("anchor_ratio", "rho"),
         ("recursive_steps", "N"), ("rcaf_anchor", ""), ("rcaf_form", ""), ("rcaf_tail", ""),
-        ("rcaf_query_fraction", ""), ("consistency_loss", ""), ("residual_clamp", "gamma"), ("freq_weight", "lambda_freq"),
+        ("rcaf_query_fraction", ""), ("consistency_loss", ""), ("consistency_warmup_steps", ""),
+        ("residual_clamp", "gamma"), ("freq_weight", "lambda_freq"),
         ("freq_warmup_steps", "E_warmup"), ("focal_alpha", "alpha"), ("mask_sigma", "sigma"),
         ("cfm_margin", "m"), ("cfm_weight", "lambda_CFM"), ("ema_decay", "beta"),
     ]

@@ -63,6 +63,7 @@ def test_paper_preset_is_the_papers_objective_and_schedule():
     assert (paper.rcaf_query_fraction, paper.consistency_loss, paper.scheduler_type) == (0.0, "l2", "cosine")
     assert (paper.anchor_ratio, paper.residual_clamp, paper.flow_batch_ratio) == (0.2, 5.0, 0.75)
     assert type(paper.get_scheduler_preset()).__name__ == "CosineDecayWithWarmupSchedulerConfig"
+    assert paper.consistency_warmup_steps == 0
     # The defaults depart from it in the schedule only (so far); overrides still apply.
     default = OneStepFlowConfig()
     assert {f for f in PAPER_OBJECTIVE if getattr(default, f) != getattr(paper, f)} == {"scheduler_type"}

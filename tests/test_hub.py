@@ -30,7 +30,7 @@ from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
 from lerobot_onestep import OneStepFlowConfig, hub
-from lerobot_onestep.configuration_onestep_flow import PAPER_OBJECTIVE
+from lerobot_onestep.configuration_onestep_flow import MEANFLOW_OBJECTIVE, PAPER_OBJECTIVE
 from lerobot_onestep.modeling_onestep_flow import OneStepFlowPolicy
 
 from conftest import ACTION_DIM, STATE_DIM, TINY_MODEL, write_dataset
@@ -251,7 +251,7 @@ def test_card_describes_the_consistency_target_and_loss_the_checkpoint_was_train
     assert "long-span prediction" not in distill
     other = _method_part(small_config(rcaf_anchor="model", rcaf_form="direct", rcaf_tail="span"))
     assert "`rcaf_anchor=model`, `rcaf_form=direct`, `rcaf_tail=span`" in other
-    assert "MeanFlow" in _method_part(small_config(consistency_target="meanflow"))
+    assert "MeanFlow" in _method_part(small_config(**MEANFLOW_OBJECTIVE))
     # The configuration table names the recipe's fields with their values.
     assert "| `consistency_loss` | l1 |" in hub.make_model_card(small_config(consistency_loss="l1"), "user/data").text
 

@@ -9,7 +9,7 @@ from safetensors.torch import load_file
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_onestep import OneStepFlowConfig
-from lerobot_onestep.configuration_onestep_flow import DISTILL_OBJECTIVE, PAPER_OBJECTIVE
+from lerobot_onestep.configuration_onestep_flow import DISTILL_OBJECTIVE, MEANFLOW_OBJECTIVE, PAPER_OBJECTIVE
 from lerobot_onestep import losses
 from lerobot_onestep.modeling_onestep_flow import OneStepFlowPolicy
 
@@ -322,7 +322,7 @@ def test_maniflow_target_option(features):
 
 @pytest.mark.parametrize("velocity", ["data", "model"])
 def test_meanflow_target_trains_the_student_through_a_detached_target(features, monkeypatch, velocity):
-    policy = make_policy(features, consistency_target="meanflow", meanflow_velocity=velocity, rcaf_query_fraction=1.0)
+    policy = make_policy(features, **{**MEANFLOW_OBJECTIVE, "meanflow_velocity": velocity, "rcaf_query_fraction": 1.0})
     randomise_heads(policy)
     calls, targets = [], []
     original_target, original_loss = losses.meanflow_target, losses.meanflow_loss
@@ -645,7 +645,7 @@ def test_shared_noise_cfm_engages_its_hinge(features):
 
 
 def test_consistency_warmup_moves_the_target_from_the_ot_velocity_to_the_teachers(state_features, monkeypatch):
-    policy = make_policy(state_features, consistency_warmup_steps=100).train()
+    policy = make_policy(state_features, **{**PAPER_OBJECTIVE, "consistency_warmup_steps": 100}).train()
     randomise_heads(policy)
     captured = []
     real = losses.rcaf_loss
@@ -672,7 +672,8 @@ def test_consistency_warmup_moves_the_target_from_the_ot_velocity_to_the_teacher
     for step, expected in ((0, 0.0), (25, 0.25), (100, 1.0), (400, 1.0)):
         policy.optimizer_step.fill_(step)
         assert policy.consistency_target_weight() == expected
-    assert make_policy(state_features).consistency_target_weight() == 1.0  # off by default (the paper)
+    assert make_policy(state_features, **PAPER_OBJECTIVE).consistency_target_weight() == 1.0  # off in the paper
+    assert make_policy(state_features).consistency_target_weight() == 1.0  # and by default
 
 
 def test_consistency_loss_l1_regresses_the_consistency_part_with_absolute_error(state_features, monkeypatch):

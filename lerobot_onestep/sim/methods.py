@@ -189,7 +189,8 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
             flags = (*(f for f in flags if not f.startswith("--policy.rcaf_query_fraction=")),
                      f"--policy.rcaf_query_fraction={share / 100}")
         if match.group(2) is not None:
-            flags = (*flags, f"--policy.consistency_warmup_steps={int(match.group(2))}")
+            flags = (*(f for f in flags if not f.startswith("--policy.consistency_warmup_steps=")),
+                     f"--policy.consistency_warmup_steps={int(match.group(2))}")
         if match.group(3):
             flags = (*(f for f in flags if not f.startswith("--policy.consistency_loss=")), "--policy.consistency_loss=l1")
     elif match := re.fullmatch(r"onestep_flow_meanflow(_data)?", base):
