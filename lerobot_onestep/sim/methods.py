@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from ..configuration_onestep_flow import DISTILL_OBJECTIVE, FLOWMAP_OBJECTIVE, MEANFLOW_OBJECTIVE, PAPER_OBJECTIVE
 from .train import CPU_MODEL_FLAGS
@@ -255,14 +255,15 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         raise ValueError(f"Method {name!r}: the number of inference steps must be >= 1; got {nfe}.")
     if base in ("act", "act_default") and nfe != 1:
         raise ValueError(f"Method {name!r}: ACT decodes a chunk in one forward pass; expected 1 NFE, got {nfe}.")
-    if tilde:
-        if "--policy.type=onestep_flow" not in flags:
-            raise ValueError(f"Method {name!r}: '~' sets onestep_flow's noise_scale; {base!r} is not an onestep_flow method.")
-        eval_config = (*eval_config, ("noise_scale", noise_scale))
-    return Method(
+    method = Method(
         name=name.strip(), run=run, train_flags=tuple(flags), num_inference_steps=nfe, eval_config=eval_config,
         teacher=teacher,
     )
+    if tilde:
+        if method.policy_type != "onestep_flow":
+            raise ValueError(f"Method {name!r}: '~' sets onestep_flow's noise_scale; {base!r} is not an onestep_flow method.")
+        method = replace(method, eval_config=(*eval_config, ("noise_scale", noise_scale)))
+    return method
 
 
 def _sized(flags: tuple[str, ...], size: str) -> tuple[str, ...]:
