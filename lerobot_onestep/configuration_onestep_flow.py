@@ -54,11 +54,19 @@ FLOWMAP_OBJECTIVE = {
 # The distillation recipe: the flow-map recipe with an instantaneous 9-step tail, so that the one-step target
 # is 10 Euler steps of the flow part's own velocity field (what fm10 samples).
 DISTILL_OBJECTIVE = {**FLOWMAP_OBJECTIVE, "rcaf_tail": "instantaneous", "recursive_steps": 9}
+# The config's default objective (not the paper's): the distillation recipe regressed with absolute error, its
+# target warmed up from the sample's x1 - x0 over the first 500 optimizer steps. Measured against the paper's
+# objective on the same demos, steps and seeds (bench size, 3,000 steps, three training seeds; docs/benchmarks.md,
+# "The default objective"): level on push-v3 (0.96 against 0.97) and assembly-v3, ahead on the two multimodal tasks
+# (the point mass 0.82 against 0.69 with the demonstrations' routes kept). `OneStepFlowConfig()` has these values;
+# `PAPER_OBJECTIVE` (or `paper_preset()`, the bench's `onestep_flow_paper`) restores the paper's.
+DEFAULT_OBJECTIVE = {**DISTILL_OBJECTIVE, "consistency_loss": "l1", "consistency_warmup_steps": 500}
 # MeanFlow's average-velocity target (`losses.meanflow_target`, not in the paper) with the EMA teacher's
 # instantaneous velocity, MeanFlow's adaptive loss weight and the flow-map recipe's query coverage.
 MEANFLOW_OBJECTIVE = {
     "consistency_target": "meanflow",
     "consistency_loss": "l2",
+    "consistency_warmup_steps": 0,
     "meanflow_velocity": "model",
     "meanflow_loss_power": 1.0,
     "rcaf_query_fraction": 0.25,
@@ -70,10 +78,16 @@ MEANFLOW_OBJECTIVE = {
 class OneStepFlowConfig(PreTrainedConfig):
     """Configuration for `OneStepFlowPolicy`, a DiTX flow policy that acts with one network call.
 
-    Defaults are the paper's (appendix, "Detailed hyperparameters", RoboTwin column) except the
-    learning-rate schedule, "wsd" instead of a cosine decay (see `scheduler_type`: a measured departure;
-    `--policy.scheduler_type=cosine` restores the paper's; `OneStepFlowConfig.paper_preset()` is the paper's
-    objective and schedule whatever the defaults, `PAPER_OBJECTIVE` its fields). They describe a
+    Defaults are the paper's (appendix, "Detailed hyperparameters", RoboTwin column) except two measured
+    departures: the learning-rate schedule, "wsd" instead of a cosine decay (see `scheduler_type`), and the
+    consistency part's target, `DEFAULT_OBJECTIVE`: the distillation recipe (`rcaf_anchor="model"`,
+    `rcaf_form="direct"`, `rcaf_tail="instantaneous"`, `recursive_steps=9`, `rcaf_query_fraction=0.25`: the
+    one-step target is the EMA teacher's 10-step Euler sampler) regressed with absolute error
+    (`consistency_loss="l1"`) after a 500-step warm-up (`consistency_warmup_steps`), which kept push-v3 and
+    assembly-v3 level with the paper's objective and beat it on multimodal demonstrations (docs/benchmarks.md,
+    "The default objective"). `OneStepFlowConfig.paper_preset()` is the paper's objective and schedule
+    whatever the defaults (`PAPER_OBJECTIVE` its fields, as lerobot-train flags in the comment above it;
+    the bench's `onestep_flow_paper`). They describe a
     DiTX of about 180M parameters (plus 11M per ResNet-18) that takes tens of seconds a training step
     on a CPU at batch 64; for CPU work use the named preset `OneStepFlowConfig.cpu_preset()` or the
     flags `--policy.n_layers=4 --policy.dim_model=256 --policy.n_heads=4`.
@@ -162,28 +176,32 @@ class OneStepFlowConfig(PreTrainedConfig):
             the anchor step (rho * span) and each of the N tail steps above 0.005.
         anchor_ratio: rho, the anchor step's share of the span (Eq. 7). Paper: 0.2. Must lie in (0, 1):
             the paper reports divergence as rho -> 0, since the target's gain is 1/rho.
-        recursive_steps: N, the number of teacher steps in RCAF's recursive tail. Paper: 2.
+        recursive_steps: N, the number of teacher steps in RCAF's recursive tail. Paper: 2; default 9 (with the
+            model anchor, the one-step target is then 10 Euler steps: `DEFAULT_OBJECTIVE`).
         residual_clamp: gamma, the bound on the residual correction xi. Paper: 5.0.
         rcaf_anchor: Velocity of RCAF's anchor step (`losses.rcaf_target`): "data", the sample's OT velocity
             x1 - x0 (the paper); "model", the EMA teacher's instantaneous velocity v(x_s, t_s, 0), whose
-            fixed point is the flow map instead of a blend of modes; "scheduled", a blend that moves from
-            the data velocity to the model's over `rcaf_anchor_warmup_steps`. See docs/method.md, "Where we
-            depart from the paper".
-        rcaf_form: "residual", the paper's v_long - clamp(xi); "direct", the unit-gain target
+            fixed point is the flow map instead of a blend of modes (the default); "scheduled", a blend that
+            moves from the data velocity to the model's over `rcaf_anchor_warmup_steps`. See docs/method.md,
+            "Where we depart from the paper".
+        rcaf_form: "residual", the paper's v_long - clamp(xi); "direct" (the default), the unit-gain target
             rho * v_anchor + D_rec / dt with the same fixed point and no v_long call.
         rcaf_tail: Velocity of the recursive tail's N steps: "span", the teacher's span-conditioned
-            v(x, t, dt/N) (the paper); "instantaneous", its v(x, t, 0). With the model anchor and the
-            direct form the target is then N + 1 Euler steps of the flow part's own velocity: the
+            v(x, t, dt/N) (the paper); "instantaneous" (the default), its v(x, t, 0). With the model anchor
+            and the direct form the target is then N + 1 Euler steps of the flow part's own velocity: the
             one-step student distills the flow part's multi-step sampler.
         consistency_warmup_steps: Optimizer steps over which the consistency part's target moves linearly from
             the sample's OT velocity x1 - x0 (at the query (0, 1): the conditional mean chunk, what 1-NFE flow
             matching learns) to the teacher's target (RCAF, ManiFlow or MeanFlow); 0 (the paper): the
             teacher's target from the first step. Not in the paper: a young teacher's target is noise that
-            the network shared with the flow part also fits.
+            the network shared with the flow part also fits. Default 500: on push-v3 it removed the 0.10 that
+            the absolute-error distillation recipe lost at 3,000 steps without it. A run much shorter than
+            ~2,000 steps spends a large share of itself warming up; scale it with the run.
         rcaf_anchor_warmup_steps: Optimizer steps over which a "scheduled" anchor's model share grows
             linearly from 0 to 1; 0 means the model velocity from the first step. Ignored by the others.
         rcaf_query_fraction: Share of the consistency part drawn exactly at (t_s, dt) = (0, 1), the only
-            query of 1-NFE inference; the rest keeps dt ~ U[dt_min, 1], t_s ~ U[0, 1 - dt]. 0: the paper.
+            query of 1-NFE inference; the rest keeps dt ~ U[dt_min, 1], t_s ~ U[0, 1 - dt]. 0: the paper;
+            default 0.25.
         teacher_path: Two-stage distillation (not in the paper): a finished onestep_flow checkpoint directory
             (`.../checkpoints/<step>/pretrained_model`, typically plain flow matching, the fm10 of the
             benchmark) that replaces the EMA teacher in the consistency part's target, frozen, and whose
@@ -193,10 +211,11 @@ class OneStepFlowConfig(PreTrainedConfig):
             `rcaf_form=direct`, `rcaf_tail=instantaneous`). Read only by training: a saved student does not
             need the teacher to act. None: one-stage training with the EMA teacher.
         consistency_loss: Distance of the consistency part's regression onto an RCAF or ManiFlow target
-            (`losses.rcaf_loss`): "l2", the squared error of the paper's Eq. 6, or "l1", the absolute error (not
-            in the paper; ACT's loss), which where the student cannot resolve a target that jumps between modes
-            settles on one of them instead of their mean. MeanFlow keeps its own weighted squared error
-            (`meanflow_loss_power`), so "l1" with `consistency_target="meanflow"` is refused.
+            (`losses.rcaf_loss`): "l2", the squared error of the paper's Eq. 6, or "l1" (the default), the
+            absolute error (not in the paper; ACT's loss), which where the student cannot resolve a target that
+            jumps between modes settles on one of them instead of their mean. MeanFlow keeps its own weighted
+            squared error (`meanflow_loss_power`), so "l1" with `consistency_target="meanflow"` is refused: set
+            `consistency_loss=l2` with it (`MEANFLOW_OBJECTIVE` does).
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
             variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.
@@ -293,16 +312,16 @@ class OneStepFlowConfig(PreTrainedConfig):
     flow_batch_ratio: float = 0.75
     dt_min: float = 0.05
     anchor_ratio: float = 0.2
-    recursive_steps: int = 2
+    recursive_steps: int = DEFAULT_OBJECTIVE["recursive_steps"]
     residual_clamp: float = 5.0
-    rcaf_anchor: str = "data"
-    rcaf_form: str = "residual"
-    rcaf_tail: str = "span"
+    rcaf_anchor: str = DEFAULT_OBJECTIVE["rcaf_anchor"]
+    rcaf_form: str = DEFAULT_OBJECTIVE["rcaf_form"]
+    rcaf_tail: str = DEFAULT_OBJECTIVE["rcaf_tail"]
     rcaf_anchor_warmup_steps: int = 0
-    consistency_warmup_steps: int = 0
-    rcaf_query_fraction: float = 0.0
+    consistency_warmup_steps: int = DEFAULT_OBJECTIVE["consistency_warmup_steps"]
+    rcaf_query_fraction: float = DEFAULT_OBJECTIVE["rcaf_query_fraction"]
     teacher_path: str | None = None
-    consistency_loss: str = "l2"
+    consistency_loss: str = DEFAULT_OBJECTIVE["consistency_loss"]
     meanflow_velocity: str = "model"
     meanflow_loss_power: float = 1.0
     freq_weight: float = 0.2
@@ -330,7 +349,7 @@ class OneStepFlowConfig(PreTrainedConfig):
 
     @classmethod
     def cpu_preset(cls, **overrides) -> OneStepFlowConfig:
-        """A CPU-sized model (4 layers, 4 heads, 256 wide) with the paper's objective unchanged."""
+        """A CPU-sized model (4 layers, 4 heads, 256 wide) with the default objective unchanged."""
         values = {"n_layers": 4, "n_heads": 4, "dim_model": 256, "device": "cpu"}
         values.update(overrides)
         return cls(**values)
@@ -473,7 +492,7 @@ class OneStepFlowConfig(PreTrainedConfig):
             self.consistency_loss in CONSISTENCY_DISTANCES
             and (self.consistency_loss == "l2" or self.consistency_target != "meanflow"),
             f"one of {CONSISTENCY_DISTANCES}, and 'l2' with consistency_target='meanflow' (MeanFlow weights its own "
-            "squared error)",
+            "squared error; the default is 'l1', so set --policy.consistency_loss=l2 with it)",
         )
         check("meanflow_velocity", self.meanflow_velocity in MEANFLOW_VELOCITIES, f"one of {MEANFLOW_VELOCITIES}")
         check("meanflow_loss_power", is_real(self.meanflow_loss_power) and self.meanflow_loss_power >= 0, "a number >= 0")

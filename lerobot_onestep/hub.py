@@ -16,7 +16,7 @@ from huggingface_hub import ModelCard, ModelCardData
 from lerobot import __version__ as lerobot_version
 
 from . import __version__ as plugin_version
-from .configuration_onestep_flow import OneStepFlowConfig
+from .configuration_onestep_flow import DEFAULT_OBJECTIVE, PAPER_OBJECTIVE, OneStepFlowConfig
 from .pointcloud import OBS_POINT_CLOUD
 
 if TYPE_CHECKING:
@@ -125,7 +125,13 @@ def _method_section(config: OneStepFlowConfig) -> str:
     elif off:
         objective = f"This checkpoint was trained with an **ablated objective**: {' and '.join(off)} disabled."
     else:
-        objective = "This checkpoint was trained with the full objective (RCAF + DTFC + CFM)."
+        objective = "This checkpoint was trained with the full objective (RCAF + DTFC + CFM)"
+        if all(getattr(config, f) == v for f, v in DEFAULT_OBJECTIVE.items()) and config.consistency_target == "rcaf":
+            objective += " in the plugin's default form (`DEFAULT_OBJECTIVE`, measured departures from the paper)."
+        elif all(getattr(config, f) == v for f, v in PAPER_OBJECTIVE.items() if f != "scheduler_type"):
+            objective += " as the paper writes it."
+        else:
+            objective += "."
     if config.num_inference_steps == 1:
         span = 1 if config.uses_consistency else 0  # a model never trained on spans is queried at dt = 0
         inference = f"It acts with **one network call per action chunk**: `x1 = x0 + v(x0, t=0, dt={span}, c)`."
@@ -187,7 +193,13 @@ def _rcaf_description(config: OneStepFlowConfig) -> str:
             f"`rcaf_anchor={config.rcaf_anchor}`, `rcaf_form={config.rcaf_form}`, `rcaf_tail={config.rcaf_tail}` "
             f"and {config.recursive_steps} recursive steps"
         )
-    return f"{target}, {loss}."
+    warmup = (
+        f"; its target is warmed up from the sample's straight-line velocity `x1 - x0` over the first "
+        f"{config.consistency_warmup_steps} optimizer steps (`consistency_warmup_steps`, not in the paper)"
+        if config.consistency_warmup_steps
+        else ""
+    )
+    return f"{target}, {loss}{warmup}."
 
 
 def _configuration_section(config: OneStepFlowConfig) -> str:

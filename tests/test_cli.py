@@ -115,6 +115,10 @@ def test_paper_and_flowmap_recipes_name_their_rcaf_target_and_parse_into_configs
     assert absolute.run == "onestep_flow_distill_w500_l1"
     assert (config(absolute).consistency_loss, config(absolute).consistency_warmup_steps) == ("l1", 500)
     assert config(distill).consistency_loss == "l2"
+    # Each suffix overrides its field in place: every field is set once.
+    for method in ("onestep_flow_distill_q50_w200_l1", "onestep_flow_meanflow_data", "onestep_flow_paper", "maniflow"):
+        keys = [flag.partition("=")[0] for flag in resolve_method(method, "curve").train_flags]
+        assert len(keys) == len(set(keys)), method
 
 
 def test_meanflow_methods_name_their_target_and_parse_into_configs():
@@ -123,12 +127,12 @@ def test_meanflow_methods_name_their_target_and_parse_into_configs():
     import lerobot_onestep  # noqa: F401  (registers onestep_flow)
 
     def config(method):
-        overrides = {}
-        for flag in method.train_flags:
-            key, _, value = flag.removeprefix("--policy.").partition("=")
-            if key.startswith(("meanflow_", "consistency_", "rcaf_")):
-                overrides[key] = float(value) if key in ("rcaf_query_fraction", "meanflow_loss_power") else value
-        return PreTrainedConfig.get_choice_class("onestep_flow")(**overrides)
+        # Parsed by draccus as lerobot-train parses them (the policy type chosen already).
+        import draccus
+
+        args = [f"--{flag.removeprefix('--policy.')}" for flag in method.train_flags
+                if flag.startswith("--policy.") and not flag.startswith("--policy.type=")]
+        return draccus.parse(config_class=PreTrainedConfig.get_choice_class("onestep_flow"), args=args)
 
     meanflow, data = resolve_method("onestep_flow_meanflow", "bench"), resolve_method("onestep_flow_meanflow_data")
     assert meanflow.run == "onestep_flow_meanflow" and data.run == "onestep_flow_meanflow_data"
@@ -662,6 +666,8 @@ def test_two_stage_method_trains_its_fm_teacher_first_and_points_the_student_at_
         ("onestep_flow_distill", "DISTILL_OBJECTIVE"),
         ("onestep_flow_meanflow", "MEANFLOW_OBJECTIVE"),
         ("onestep_flow_2stage", "DISTILL_OBJECTIVE"),
+        # The candidate measured before it became the default names the default's fields and values.
+        ("onestep_flow_distill_w500_l1", "DEFAULT_OBJECTIVE"),
     ],
 )
 def test_named_recipe_methods_train_exactly_the_config_modules_recipe(method, recipe):

@@ -1,4 +1,4 @@
-"""OneStepFlowConfig: paper defaults, validation messages, registration and plugin discovery."""
+"""OneStepFlowConfig: the paper's defaults and the measured departures, validation messages, registration and plugin discovery."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from lerobot.configs import PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_onestep import OneStepFlowConfig
-from lerobot_onestep.configuration_onestep_flow import PAPER_OBJECTIVE
+from lerobot_onestep.configuration_onestep_flow import DEFAULT_OBJECTIVE, DISTILL_OBJECTIVE, PAPER_OBJECTIVE
 from lerobot_onestep.errors import OneStepFlowConfigError
 
 
@@ -40,7 +40,7 @@ def test_lerobot_discovers_the_plugin_by_distribution_name():
     assert last_line_of_fresh_interpreter(code) == "OneStepFlowPolicy"
 
 
-def test_defaults_are_the_papers():
+def test_defaults_are_the_papers_outside_the_departures():
     cfg = OneStepFlowConfig()
     assert (cfg.n_obs_steps, cfg.horizon) == (2, 16)
     assert (cfg.n_layers, cfg.n_heads, cfg.dim_model, cfg.timestep_embed_dim) == (12, 8, 768, 128)
@@ -48,7 +48,7 @@ def test_defaults_are_the_papers():
     assert cfg.num_inference_steps == 1
     assert cfg.push_to_hub is False
     assert cfg.vision_backbone == "resnet18" and cfg.use_group_norm and cfg.pretrained_backbone_weights is None
-    assert (cfg.flow_batch_ratio, cfg.recursive_steps, cfg.anchor_ratio, cfg.residual_clamp) == (0.75, 2, 0.2, 5.0)
+    assert (cfg.flow_batch_ratio, cfg.anchor_ratio, cfg.residual_clamp) == (0.75, 0.2, 5.0)
     assert (cfg.freq_weight, cfg.focal_alpha, cfg.mask_sigma) == (0.2, 2.0, 0.3)
     assert (cfg.cfm_margin, cfg.cfm_weight) == (0.4, 0.1)
     assert cfg.use_rcaf and cfg.use_dtfc and cfg.use_cfm and cfg.consistency_target == "rcaf"
@@ -64,9 +64,11 @@ def test_paper_preset_is_the_papers_objective_and_schedule():
     assert (paper.anchor_ratio, paper.residual_clamp, paper.flow_batch_ratio) == (0.2, 5.0, 0.75)
     assert type(paper.get_scheduler_preset()).__name__ == "CosineDecayWithWarmupSchedulerConfig"
     assert paper.consistency_warmup_steps == 0
-    # The defaults depart from it in the schedule only (so far); overrides still apply.
+    # The defaults depart from it in the schedule and in the consistency target's fields (DEFAULT_OBJECTIVE)
+    # and nowhere else; overrides still apply.
     default = OneStepFlowConfig()
-    assert {f for f in PAPER_OBJECTIVE if getattr(default, f) != getattr(paper, f)} == {"scheduler_type"}
+    departures = {f for f in PAPER_OBJECTIVE if getattr(default, f) != getattr(paper, f)}
+    assert departures == {"scheduler_type", *DEFAULT_OBJECTIVE}
     assert OneStepFlowConfig.paper_preset(n_layers=2).n_layers == 2
 
 
@@ -140,9 +142,23 @@ def test_invalid_values_name_field_and_value(field, value):
 
 def test_consistency_loss_l1_is_refused_with_meanflow():
     assert OneStepFlowConfig(consistency_loss="l1").consistency_loss == "l1"
-    assert OneStepFlowConfig().consistency_loss == "l2"  # the paper's Eq. 6
+    assert OneStepFlowConfig.paper_preset().consistency_loss == "l2"  # the paper's Eq. 6
     with pytest.raises(OneStepFlowConfigError, match="consistency_loss='l1'.*meanflow"):
         OneStepFlowConfig(consistency_loss="l1", consistency_target="meanflow")
+    # The default is l1, so MeanFlow alone is refused with a message that names the fix.
+    with pytest.raises(OneStepFlowConfigError, match="set --policy.consistency_loss=l2"):
+        OneStepFlowConfig(consistency_target="meanflow")
+    assert OneStepFlowConfig(consistency_target="meanflow", consistency_loss="l2").consistency_loss == "l2"
+
+
+def test_default_objective_is_the_distillation_recipe_with_absolute_error_and_a_warm_up():
+    cfg = OneStepFlowConfig()
+    assert {f: getattr(cfg, f) for f in DEFAULT_OBJECTIVE} == DEFAULT_OBJECTIVE
+    assert {f: v for f, v in DEFAULT_OBJECTIVE.items() if DISTILL_OBJECTIVE.get(f) != v} == {
+        "consistency_loss": "l1", "consistency_warmup_steps": 500
+    }
+    assert (cfg.rcaf_anchor, cfg.rcaf_form, cfg.rcaf_tail, cfg.recursive_steps) == ("model", "direct", "instantaneous", 9)
+    assert cfg.rcaf_query_fraction == 0.25 and cfg.teacher_path is None and cfg.consistency_target == "rcaf"
 
 
 def test_validate_features_requires_action_and_an_input():
@@ -236,8 +252,9 @@ def test_validate_features_rejects_a_point_cloud_typed_as_environment_state():
         point_cloud_config((512, 3), feature_type=FeatureType.ENV).validate_features()
 
 
-def test_defaults_are_the_papers_rcaf_target_and_cfm_negatives():
-    cfg = OneStepFlowConfig()
-    assert (cfg.rcaf_anchor, cfg.rcaf_form, cfg.rcaf_query_fraction, cfg.cfm_negatives) == (
+def test_paper_preset_has_the_papers_rcaf_target_and_the_default_its_cfm_negatives():
+    paper = OneStepFlowConfig.paper_preset()
+    assert (paper.rcaf_anchor, paper.rcaf_form, paper.rcaf_query_fraction, paper.cfm_negatives) == (
         "data", "residual", 0.0, "rolled_target"
     )
+    assert OneStepFlowConfig().cfm_negatives == "rolled_target"

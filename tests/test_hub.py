@@ -252,6 +252,11 @@ def test_card_describes_the_consistency_target_and_loss_the_checkpoint_was_train
     other = _method_part(small_config(rcaf_anchor="model", rcaf_form="direct", rcaf_tail="span"))
     assert "`rcaf_anchor=model`, `rcaf_form=direct`, `rcaf_tail=span`" in other
     assert "MeanFlow" in _method_part(small_config(**MEANFLOW_OBJECTIVE))
+    # The default objective names itself and its warm-up; the paper's recipe says so too.
+    default = _method_part(small_config())
+    assert "default form" in default and "distillation form" in default and "absolute error" in default
+    assert "over the first 500 optimizer steps" in default
+    assert "as the paper writes it" in paper and "warmed up" not in paper and "default form" not in paper
     # The configuration table names the recipe's fields with their values.
     assert "| `consistency_loss` | l1 |" in hub.make_model_card(small_config(consistency_loss="l1"), "user/data").text
 
@@ -375,3 +380,15 @@ def test_pickle_only_repo_fails_and_is_never_unpickled(pickle_only_repo):
 def test_pickle_only_repo_error_names_the_missing_safetensors(pickle_only_repo):
     with pytest.raises(FileNotFoundError, match=f"model.safetensors.*{REPO_ID}|{REPO_ID}.*model.safetensors"):
         get_policy_class("onestep_flow").from_pretrained(REPO_ID)
+
+
+def test_a_checkpoint_saved_with_the_papers_objective_keeps_it_whatever_the_defaults(tmp_path):
+    # A checkpoint saved before the default objective changed records every field in its config.json, so
+    # loading (or resuming) it trains and acts with the objective it was saved with, not today's defaults.
+    saved = small_policy(**PAPER_OBJECTIVE)
+    saved.save_pretrained(tmp_path)
+    written = json.loads((tmp_path / "config.json").read_text())
+    assert {field: written[field] for field in PAPER_OBJECTIVE} == PAPER_OBJECTIVE
+    loaded = OneStepFlowPolicy.from_pretrained(tmp_path).config
+    assert {field: getattr(loaded, field) for field in PAPER_OBJECTIVE} == PAPER_OBJECTIVE
+    assert OneStepFlowConfig().rcaf_anchor != loaded.rcaf_anchor  # the defaults differ from what it keeps

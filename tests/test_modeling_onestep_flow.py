@@ -673,7 +673,11 @@ def test_consistency_warmup_moves_the_target_from_the_ot_velocity_to_the_teacher
         policy.optimizer_step.fill_(step)
         assert policy.consistency_target_weight() == expected
     assert make_policy(state_features, **PAPER_OBJECTIVE).consistency_target_weight() == 1.0  # off in the paper
-    assert make_policy(state_features).consistency_target_weight() == 1.0  # and by default
+    # The default warms up over 500 steps (DEFAULT_OBJECTIVE): the OT velocity alone at step 0.
+    default = make_policy(state_features)
+    assert default.config.consistency_warmup_steps == 500 and default.consistency_target_weight() == 0.0
+    default.optimizer_step.fill_(250)
+    assert default.consistency_target_weight() == 0.5
 
 
 def test_consistency_loss_l1_regresses_the_consistency_part_with_absolute_error(state_features, monkeypatch):

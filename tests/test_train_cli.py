@@ -18,9 +18,11 @@ pytestmark = pytest.mark.slow
 # What LeRobot's CLIs do at start-up: import every installed `lerobot_policy_*` distribution.
 register_third_party_plugins()
 
+# The default objective's (its direct form has no residual xi: the paper's rcaf_xi_* are tested in
+# test_modeling_onestep_flow.py; the warm-up's weight is logged while it lasts, all 4 steps here).
 DIAGNOSTICS = (
-    "loss_flow", "loss_dtfc", "dtfc_alpha_curr", "loss_rcaf", "rcaf_xi_max", "rcaf_xi_clamped_frac",
-    "cfm_l_neg_mean", "cfm_hinge_active_frac", "spec_rel_err_low", "spec_rel_err_high",
+    "loss_flow", "loss_dtfc", "dtfc_alpha_curr", "loss_rcaf", "rcaf_anchor_gap_rms", "rcaf_target_rms",
+    "consistency_target_weight", "cfm_l_neg_mean", "cfm_hinge_active_frac", "spec_rel_err_low", "spec_rel_err_high",
 )
 
 

@@ -42,7 +42,6 @@ def policy_flags(fields: dict) -> tuple[str, ...]:
 PAPER_RCAF_FLAGS = policy_flags(PAPER_OBJECTIVE)
 FLOWMAP_RCAF_FLAGS = policy_flags(FLOWMAP_OBJECTIVE)
 DISTILL_RCAF_FLAGS = policy_flags(DISTILL_OBJECTIVE)
-MEANFLOW_FLAGS = policy_flags(MEANFLOW_OBJECTIVE)
 # All three switches off: plain conditional flow matching over the whole batch (paper Eq. 3).
 PLAIN_FM_FLAGS = ("--policy.use_rcaf=false", "--policy.use_dtfc=false", "--policy.use_cfm=false")
 ABLATION_SWITCHES = {"+rcaf": "use_rcaf", "+dtfc": "use_dtfc", "+cfm": "use_cfm"}
@@ -111,7 +110,8 @@ SHORT_RUN_LR = 2e-4
 # runs; a short run uses ten times that, below onestep_flow's SHORT_RUN_LR, which it reaches after a warm-up.
 ACT_SHORT_RUN_LR = 1e-4
 METHOD_HELP = (
-    "onestep_flow (the config's defaults, 1 NFE), onestep_flow_paper (the paper's objective and schedule, "
+    "onestep_flow (the config's defaults, 1 NFE: the distillation recipe with absolute error and a 500-step "
+    "warm-up, DEFAULT_OBJECTIVE, since 2026-12-17; the paper's objective before), onestep_flow_paper (the paper's objective and schedule, "
     "whatever the defaults), "
     "onestep_flow_flowmap (model anchor, direct form, query coverage), onestep_flow_distill (the same with an "
     "instantaneous 9-step tail: distills the flow part's 10-step Euler sampler; onestep_flow_distill_qNN puts "
@@ -181,24 +181,21 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
     elif base == "onestep_flow_flowmap":
         run, flags, nfe = "onestep_flow_flowmap", (*ONESTEP_FLAGS, *FLOWMAP_RCAF_FLAGS), 1
     elif match := re.fullmatch(r"onestep_flow_distill(?:_q(\d+))?(?:_w(\d+))?(_l1)?", base):
-        run, flags, nfe = base, (*ONESTEP_FLAGS, *DISTILL_RCAF_FLAGS), 1
+        # The suffixes override fields of the recipe (each keeps its place among the recipe's flags).
+        recipe = dict(DISTILL_OBJECTIVE)
         if match.group(1) is not None:
             share = int(match.group(1))
             if not 0 <= share <= 100:
                 raise ValueError(f"Method {name!r}: the query share _qNN is a percentage in [0, 100]; got {share}.")
-            flags = (*(f for f in flags if not f.startswith("--policy.rcaf_query_fraction=")),
-                     f"--policy.rcaf_query_fraction={share / 100}")
+            recipe["rcaf_query_fraction"] = share / 100
         if match.group(2) is not None:
-            flags = (*(f for f in flags if not f.startswith("--policy.consistency_warmup_steps=")),
-                     f"--policy.consistency_warmup_steps={int(match.group(2))}")
+            recipe["consistency_warmup_steps"] = int(match.group(2))
         if match.group(3):
-            flags = (*(f for f in flags if not f.startswith("--policy.consistency_loss=")), "--policy.consistency_loss=l1")
+            recipe["consistency_loss"] = "l1"
+        run, flags, nfe = base, (*ONESTEP_FLAGS, *policy_flags(recipe)), 1
     elif match := re.fullmatch(r"onestep_flow_meanflow(_data)?", base):
-        run, flags, nfe = base, (*ONESTEP_FLAGS, *MEANFLOW_FLAGS), 1
-        if match.group(1):
-            flags = tuple(
-                "--policy.meanflow_velocity=data" if f.startswith("--policy.meanflow_velocity=") else f for f in flags
-            )
+        recipe = {**MEANFLOW_OBJECTIVE, **({"meanflow_velocity": "data"} if match.group(1) else {})}
+        run, flags, nfe = base, (*ONESTEP_FLAGS, *policy_flags(recipe)), 1
     elif base == "onestep_flow_2stage":
         run, flags, nfe, teacher = base, (*ONESTEP_FLAGS, *DISTILL_RCAF_FLAGS), 1, "fm10"
     elif match := re.fullmatch(r"fm(\d+)", base):
@@ -209,6 +206,7 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
             *ONESTEP_FLAGS,
             "--policy.consistency_target=maniflow",
             "--policy.consistency_loss=l2",
+            "--policy.consistency_warmup_steps=0",
             "--policy.use_dtfc=false",
             "--policy.use_cfm=false",
         )
