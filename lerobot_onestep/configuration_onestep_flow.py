@@ -57,8 +57,9 @@ DISTILL_OBJECTIVE = {**FLOWMAP_OBJECTIVE, "rcaf_tail": "instantaneous", "recursi
 # The config's default objective (not the paper's): the distillation recipe regressed with absolute error, its
 # target warmed up from the sample's x1 - x0 over the first 500 optimizer steps. Measured against the paper's
 # objective on the same demos, steps and seeds (bench size, 3,000 steps, three training seeds; docs/benchmarks.md,
-# "The default objective"): level on push-v3 (0.96 against 0.97) and assembly-v3, ahead on the two multimodal tasks
-# (the point mass 0.82 against 0.69 with the demonstrations' routes kept). `OneStepFlowConfig()` has these values;
+# "The default objective against the paper's"): level on push-v3 (0.96 against 0.97) and assembly-v3 (0.99 against
+# 1.00), ahead on SO-101 (0.54 against 0.39) and on the two multimodal tasks (the point mass 0.82 against 0.69 with
+# the demonstrations' routes kept, the wall task 0.91 against 0.79). `OneStepFlowConfig()` has these values;
 # `PAPER_OBJECTIVE` (or `paper_preset()`, the bench's `onestep_flow_paper`) restores the paper's.
 DEFAULT_OBJECTIVE = {**DISTILL_OBJECTIVE, "consistency_loss": "l1", "consistency_warmup_steps": 500}
 # MeanFlow's average-velocity target (`losses.meanflow_target`, not in the paper) with the EMA teacher's
@@ -84,8 +85,8 @@ class OneStepFlowConfig(PreTrainedConfig):
     `rcaf_form="direct"`, `rcaf_tail="instantaneous"`, `recursive_steps=9`, `rcaf_query_fraction=0.25`: the
     one-step target is the EMA teacher's 10-step Euler sampler) regressed with absolute error
     (`consistency_loss="l1"`) after a 500-step warm-up (`consistency_warmup_steps`), which kept push-v3 and
-    assembly-v3 level with the paper's objective and beat it on multimodal demonstrations (docs/benchmarks.md,
-    "The default objective"). `OneStepFlowConfig.paper_preset()` is the paper's objective and schedule
+    assembly-v3 level with the paper's objective and beat it on SO-101 and on multimodal demonstrations
+    (docs/benchmarks.md, "The default objective against the paper's"). `OneStepFlowConfig.paper_preset()` is the paper's objective and schedule
     whatever the defaults (`PAPER_OBJECTIVE` its fields, as lerobot-train flags in the comment above it;
     the bench's `onestep_flow_paper`). They describe a
     DiTX of about 180M parameters (plus 11M per ResNet-18) that takes tens of seconds a training step
