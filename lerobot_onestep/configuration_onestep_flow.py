@@ -86,9 +86,9 @@ class OneStepFlowConfig(PreTrainedConfig):
     one-step target is the EMA teacher's 10-step Euler sampler) regressed with absolute error
     (`consistency_loss="l1"`) after a 500-step warm-up (`consistency_warmup_steps`), which kept push-v3 and
     assembly-v3 level with the paper's objective and beat it on SO-101 and on multimodal demonstrations
-    (docs/benchmarks.md, "The default objective against the paper's"). `OneStepFlowConfig.paper_preset()` is the paper's objective and schedule
-    whatever the defaults (`PAPER_OBJECTIVE` its fields, as lerobot-train flags in the comment above it;
-    the bench's `onestep_flow_paper`). They describe a
+    (docs/benchmarks.md, "The default objective against the paper's"). `OneStepFlowConfig.paper_preset()` is
+    the paper's objective and schedule whatever the defaults (`PAPER_OBJECTIVE` its fields, as lerobot-train
+    flags in the comment above it; the bench's `onestep_flow_paper`). They describe a
     DiTX of about 180M parameters (plus 11M per ResNet-18) that takes tens of seconds a training step
     on a CPU at batch 64; for CPU work use the named preset `OneStepFlowConfig.cpu_preset()` or the
     flags `--policy.n_layers=4 --policy.dim_model=256 --policy.n_heads=4`.
@@ -196,8 +196,9 @@ class OneStepFlowConfig(PreTrainedConfig):
             matching learns) to the teacher's target (RCAF, ManiFlow or MeanFlow); 0 (the paper): the
             teacher's target from the first step. Not in the paper: a young teacher's target is noise that
             the network shared with the flow part also fits. Default 500: on push-v3 it removed the 0.10 that
-            the absolute-error distillation recipe lost at 3,000 steps without it. A run much shorter than
-            ~2,000 steps spends a large share of itself warming up; scale it with the run.
+            the absolute-error distillation recipe lost at 3,000 steps without it. Measured in 1,000- to
+            10,000-step runs only; a run much shorter than 1,000 steps spends half of itself or more warming
+            up, so shrink it with the run.
         rcaf_anchor_warmup_steps: Optimizer steps over which a "scheduled" anchor's model share grows
             linearly from 0 to 1; 0 means the model velocity from the first step. Ignored by the others.
         rcaf_query_fraction: Share of the consistency part drawn exactly at (t_s, dt) = (0, 1), the only

@@ -126,9 +126,9 @@ def _method_section(config: OneStepFlowConfig) -> str:
         objective = f"This checkpoint was trained with an **ablated objective**: {' and '.join(off)} disabled."
     else:
         objective = "This checkpoint was trained with the full objective (RCAF + DTFC + CFM)"
-        if all(getattr(config, f) == v for f, v in DEFAULT_OBJECTIVE.items()) and config.consistency_target == "rcaf":
+        if _has_rcaf_recipe(config, DEFAULT_OBJECTIVE):
             objective += " in the plugin's default form (`DEFAULT_OBJECTIVE`, measured departures from the paper)."
-        elif all(getattr(config, f) == v for f, v in PAPER_OBJECTIVE.items() if f != "scheduler_type"):
+        elif _has_rcaf_recipe(config, {f: v for f, v in PAPER_OBJECTIVE.items() if f != "scheduler_type"}):
             objective += " as the paper writes it."
         else:
             objective += "."
@@ -157,6 +157,11 @@ into a flow part and a consistency part, with an EMA copy of the network as teac
 
 {objective} {inference}
 """
+
+
+def _has_rcaf_recipe(config: OneStepFlowConfig, recipe: Mapping[str, Any]) -> bool:
+    """Whether `config` trains RCAF with every field of `recipe` (a named recipe's fields and values)."""
+    return config.consistency_target == "rcaf" and all(getattr(config, f) == v for f, v in recipe.items())
 
 
 def _rcaf_description(config: OneStepFlowConfig) -> str:

@@ -69,25 +69,11 @@ def test_sizes_swap_the_model_flags_and_keep_the_rest():
 
 
 def test_paper_and_flowmap_recipes_name_their_rcaf_target_and_parse_into_configs():
-    from lerobot.configs.policies import PreTrainedConfig
-
-    import lerobot_onestep  # noqa: F401  (registers onestep_flow)
-
     paper, flowmap = resolve_method("onestep_flow_paper", "curve"), resolve_method("onestep_flow_flowmap", "curve")
     assert paper.run != flowmap.run and paper.policy_type == flowmap.policy_type == "onestep_flow"
     assert {"--policy.n_layers=2", "--policy.dim_model=64"} <= set(paper.train_flags)
 
-    def config(method):
-        overrides = {}
-        for flag in method.train_flags:
-            key, _, value = flag.removeprefix("--policy.").partition("=")
-            if key.startswith("rcaf_"):
-                overrides[key] = float(value) if key == "rcaf_query_fraction" else value
-            elif key == "consistency_warmup_steps":
-                overrides[key] = int(value)
-            elif key == "consistency_loss":
-                overrides[key] = value
-        return PreTrainedConfig.get_choice_class("onestep_flow")(**overrides)
+    config = policy_config
 
     assert (config(paper).rcaf_anchor, config(paper).rcaf_form, config(paper).rcaf_query_fraction) == (
         "data", "residual", 0.0
@@ -122,17 +108,7 @@ def test_paper_and_flowmap_recipes_name_their_rcaf_target_and_parse_into_configs
 
 
 def test_meanflow_methods_name_their_target_and_parse_into_configs():
-    from lerobot.configs.policies import PreTrainedConfig
-
-    import lerobot_onestep  # noqa: F401  (registers onestep_flow)
-
-    def config(method):
-        # Parsed by draccus as lerobot-train parses them (the policy type chosen already).
-        import draccus
-
-        args = [f"--{flag.removeprefix('--policy.')}" for flag in method.train_flags
-                if flag.startswith("--policy.") and not flag.startswith("--policy.type=")]
-        return draccus.parse(config_class=PreTrainedConfig.get_choice_class("onestep_flow"), args=args)
+    config = policy_config
 
     meanflow, data = resolve_method("onestep_flow_meanflow", "bench"), resolve_method("onestep_flow_meanflow_data")
     assert meanflow.run == "onestep_flow_meanflow" and data.run == "onestep_flow_meanflow_data"

@@ -252,6 +252,8 @@ def test_card_describes_the_consistency_target_and_loss_the_checkpoint_was_train
     other = _method_part(small_config(rcaf_anchor="model", rcaf_form="direct", rcaf_tail="span"))
     assert "`rcaf_anchor=model`, `rcaf_form=direct`, `rcaf_tail=span`" in other
     assert "MeanFlow" in _method_part(small_config(**MEANFLOW_OBJECTIVE))
+    # MeanFlow on the paper's RCAF fields is still not the paper's recipe.
+    assert "as the paper writes it" not in _method_part(small_config(**{**PAPER_OBJECTIVE, **MEANFLOW_OBJECTIVE}))
     # The default objective names itself and its warm-up; the paper's recipe says so too.
     default = _method_part(small_config())
     assert "default form" in default and "distillation form" in default and "absolute error" in default

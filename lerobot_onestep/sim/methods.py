@@ -194,7 +194,9 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
             recipe["consistency_loss"] = "l1"
         run, flags, nfe = base, (*ONESTEP_FLAGS, *policy_flags(recipe)), 1
     elif match := re.fullmatch(r"onestep_flow_meanflow(_data)?", base):
-        recipe = {**MEANFLOW_OBJECTIVE, **({"meanflow_velocity": "data"} if match.group(1) else {})}
+        recipe = dict(MEANFLOW_OBJECTIVE)
+        if match.group(1):
+            recipe["meanflow_velocity"] = "data"
         run, flags, nfe = base, (*ONESTEP_FLAGS, *policy_flags(recipe)), 1
     elif base == "onestep_flow_2stage":
         run, flags, nfe, teacher = base, (*ONESTEP_FLAGS, *DISTILL_RCAF_FLAGS), 1, "fm10"
