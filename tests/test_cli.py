@@ -675,3 +675,18 @@ def test_tilde_suffix_evaluates_the_same_run_with_a_scaled_acting_noise():
                          ("onestep_flow~nan", "noise scale >= 0")]:
         with pytest.raises(ValueError, match=message):
             resolve_method(bad)
+
+
+def test_colon_suffix_evaluates_the_same_run_with_the_students_or_the_emas_weights():
+    plain, student = resolve_method("onestep_flow", "bench"), resolve_method("onestep_flow:student", "bench")
+    assert (student.run, student.train_flags, student.num_inference_steps) == (plain.run, plain.train_flags, 1)
+    assert dict(student.eval_config) == {"use_ema_for_inference": False}
+    assert dict(resolve_method("onestep_flow:ema").eval_config) == {"use_ema_for_inference": True}
+    both = resolve_method("onestep_flow_distill_w500_l1:student~0@10")
+    assert (both.run, both.num_inference_steps) == ("onestep_flow_distill_w500_l1", 10)
+    assert dict(both.eval_config) == {"noise_scale": 0.0, "use_ema_for_inference": False}
+    assert resolve_method("fm10:student").run == "fm"
+    for bad, message in [("act:student", "not an onestep_flow method"), ("diffusion_win_ddim10:student", "not an onestep_flow method"),
+                         ("onestep_flow:teacher", "names the weights that act"), ("onestep_flow:", "names the weights that act")]:
+        with pytest.raises(ValueError, match=message):
+            resolve_method(bad)

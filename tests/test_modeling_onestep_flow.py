@@ -136,6 +136,23 @@ def test_noise_scale_scales_the_drawn_starting_noise_and_zero_acts_deterministic
     torch.testing.assert_close(half.select_action(frame), half.predict_action_chunk(frame, noise=zero)[:, 0])
 
 
+def test_use_ema_for_inference_picks_the_weights_that_act(features):
+    policy = make_policy(features).eval()
+    randomise_heads(policy)
+    with torch.no_grad():  # make the student differ from its EMA
+        for p in policy.model.ditx.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    noise = torch.randn(1, policy.config.horizon, ACTION_DIM)
+    frame = single_frame(1)
+    ema_calls, student_calls = count_calls(policy.ema_model.ditx), count_calls(policy.model.ditx)
+    with_ema = policy.predict_action_chunk(frame, noise=noise)
+    assert (ema_calls[0], student_calls[0]) == (1, 0)
+    policy.config.use_ema_for_inference = False
+    with_student = policy.predict_action_chunk(frame, noise=noise)
+    assert (ema_calls[0], student_calls[0]) == (1, 1)
+    assert not torch.allclose(with_ema, with_student)
+
+
 def test_same_noise_gives_same_actions(features):
     policy = make_policy(features).eval()
     randomise_heads(policy)

@@ -109,6 +109,8 @@ SHORT_RUN_LR = 2e-4
 # ACT trains at a constant learning rate (no schedule, no warm-up), 1e-5 by default for LeRobot's 100k-step
 # runs; a short run uses ten times that, below onestep_flow's SHORT_RUN_LR, which it reaches after a warm-up.
 ACT_SHORT_RUN_LR = 1e-4
+# The weights an onestep_flow run acts with at evaluation (`use_ema_for_inference`), by the name after ':'.
+ACTING_WEIGHTS = {"ema": True, "student": False}
 METHOD_HELP = (
     "onestep_flow (the config's defaults, 1 NFE: the distillation recipe with absolute error and a 500-step "
     "warm-up, DEFAULT_OBJECTIVE, since 2026-12-17; the paper's objective before), onestep_flow_paper (the paper's objective and schedule, "
@@ -127,7 +129,9 @@ METHOD_HELP = (
     "diffusion_win_ddpmN (LeRobot diffusion sized to succeed, U-Net 128/256/512, N DDIM or DDPM steps; "
     "diffusion_winW_* for W/2W/4W), act (LeRobot ACT at onestep_flow's size and chunking 16/8, one forward "
     "pass), act_default (the same with ACT's chunking 100/100); append @N to evaluate at N NFE instead; ~S (onestep_flow methods) evaluates the same run with its acting noise scaled by S "
-    "(noise_scale, e.g. onestep_flow~0 acts deterministically), before any @N"
+    "(noise_scale, e.g. onestep_flow~0 acts deterministically), before any @N; :student (onestep_flow methods) "
+    "evaluates the same run acting with the student's weights instead of the EMA's (use_ema_for_inference=false; "
+    ":ema the EMA's), before any ~S"
 )
 
 
@@ -162,6 +166,7 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         raise ValueError(f"Unknown model size {size!r}; expected one of {sorted(SIZES)}.")
     base, at, nfe_text = name.strip().partition("@")
     base, tilde, scale_text = base.partition("~")
+    base, colon, weights = base.partition(":")
     unsized: tuple[str, ...] = ()  # flags that stay the same at every size
     eval_config: tuple[tuple[str, object], ...] = ()
     teacher = None
@@ -174,6 +179,11 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
             noise_scale = float("nan")
         if not (math.isfinite(noise_scale) and noise_scale >= 0):
             raise ValueError(f"Method {name!r}: the part after '~' must be a noise scale >= 0 (noise_scale); got {scale_text!r}.")
+    if colon and weights not in ACTING_WEIGHTS:
+        raise ValueError(
+            f"Method {name!r}: the part after ':' names the weights that act, one of {sorted(ACTING_WEIGHTS)}; "
+            f"got {weights!r}."
+        )
     if base == "onestep_flow":
         run, flags, nfe = "onestep_flow", ONESTEP_FLAGS, 1
     elif base == "onestep_flow_paper":
@@ -262,7 +272,13 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
     if tilde:
         if method.policy_type != "onestep_flow":
             raise ValueError(f"Method {name!r}: '~' sets onestep_flow's noise_scale; {base!r} is not an onestep_flow method.")
-        method = replace(method, eval_config=(*eval_config, ("noise_scale", noise_scale)))
+        method = replace(method, eval_config=(*method.eval_config, ("noise_scale", noise_scale)))
+    if colon:
+        if method.policy_type != "onestep_flow":
+            raise ValueError(f"Method {name!r}: ':' picks onestep_flow's acting weights; {base!r} is not an onestep_flow method.")
+        method = replace(
+            method, eval_config=(*method.eval_config, ("use_ema_for_inference", ACTING_WEIGHTS[weights]))
+        )
     return method
 
 
