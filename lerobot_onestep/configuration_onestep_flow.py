@@ -147,7 +147,11 @@ class OneStepFlowConfig(PreTrainedConfig):
         num_inference_steps: Euler steps used to generate a chunk; 1 is the method's 1-NFE mode, N > 1
             takes N steps of span 1/N (N network calls) for comparisons.
         use_ema_for_inference: Act with the EMA weights (as Diffusion Policy and ManiFlow evaluate)
-            rather than the student's.
+            rather than the student's. An inference setting only, for any checkpoint. Measured at bench size
+            (docs/benchmarks.md, "Acting with the student's weights"): at the end of a 10,000-step run the
+            student's weights kept more of a rare route (the wall task's route-share distance 0.15 against
+            0.23, three seeds) at the same success; at the end of 3,000-step runs and at mid-run checkpoints
+            they did worse (0.93 against 0.97; one mid-run seed 0.26 against 0.74), so the EMA stays the default.
         on_nonfinite_action: What `select_action` does when the network outputs NaN/inf: "raise" a
             RuntimeError, or "hold" the last finite action and log an error.
         noise_scale: Standard deviation of the starting noise x0 when acting (not in the paper, whose x0 is a
