@@ -160,6 +160,13 @@ class OneStepFlowConfig(PreTrainedConfig):
             Scales between 0 and 1 move x0 towards where a one-step map splits between routes and gave more
             blends, not fewer (docs/benchmarks.md, "Inference noise"). An inference setting only, for any
             checkpoint (`--policy.noise_scale=0`); an explicit `noise=` argument is used as given.
+        episode_noise: Draw the starting noise x0 once per episode (at the first chunk after `reset()`,
+            which LeRobot calls on every env reset) and start every chunk of that episode from it, instead
+            of a fresh draw per chunk (False, the default, as the paper and LeRobot's flow policies do).
+            Not in the paper. On multimodal demonstrations a fresh draw per chunk re-chooses the route at
+            every re-plan while the state is still ambiguous; the same x0 keeps choosing the same basin.
+            An inference setting only, for any checkpoint (`--policy.episode_noise=true`); `noise_scale`
+            applies to the drawn noise, and an explicit `noise=` argument to `select_action` is used as given.
         ema_decay: Decay beta of the EMA teacher. Paper: 0.9999.
         ema_warmup: Ramp the decay as min(ema_decay, (1 + n) / (10 + n)) over optimizer steps n (the
             rule of diffusers' EMAModel), so that a short run's EMA is not stuck at initialisation.
@@ -305,6 +312,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     use_ema_for_inference: bool = True
     on_nonfinite_action: str = "raise"
     noise_scale: float = 1.0
+    episode_noise: bool = False
 
     # EMA teacher.
     ema_decay: float = 0.9999
@@ -464,6 +472,7 @@ class OneStepFlowConfig(PreTrainedConfig):
         )
         check("on_nonfinite_action", self.on_nonfinite_action in NONFINITE_ACTION_MODES, f"one of {NONFINITE_ACTION_MODES}")
         check("noise_scale", is_real(self.noise_scale) and self.noise_scale >= 0, "a number >= 0")
+        check("episode_noise", isinstance(self.episode_noise, bool), "True or False")
         check("ema_decay", is_real(self.ema_decay) and 0 <= self.ema_decay < 1, "a number in [0, 1)")
         check("consistency_target", self.consistency_target in CONSISTENCY_TARGETS, f"one of {CONSISTENCY_TARGETS}")
         check("flow_batch_ratio", is_real(self.flow_batch_ratio) and 0 < self.flow_batch_ratio < 1, "a number in (0, 1)")

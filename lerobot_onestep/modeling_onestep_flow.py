@@ -195,6 +195,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         self._obs_queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self.model.encoder.input_keys}
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
         self._last_action: Tensor | None = None
+        self._episode_noise: Tensor | None = None  # x0 of every chunk this episode (`episode_noise`)
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -406,6 +407,8 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             queue.append(latest)
         if len(self._action_queue) == 0:
             window = {key: torch.stack(list(queue), dim=1) for key, queue in self._obs_queues.items()}
+            if noise is None and self.config.episode_noise:
+                noise = self._episode_start_noise(window)
             chunk = self.predict_action_chunk(window, noise=noise)
             if not torch.isfinite(chunk).all():
                 chunk = self._handle_nonfinite(chunk)
@@ -413,6 +416,14 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         action = self._action_queue.popleft()
         self._last_action = action
         return action
+
+    def _episode_start_noise(self, window: dict[str, Tensor]) -> Tensor:
+        """This episode's x0 (`episode_noise`): drawn at its first chunk, then the same for every chunk."""
+        if self._episode_noise is None:
+            like = next(iter(window.values()))
+            shape = (like.shape[0], self.config.horizon, self.config.action_feature.shape[0])
+            self._episode_noise = self.config.noise_scale * torch.randn(shape, device=like.device)
+        return self._episode_noise
 
     def _handle_nonfinite(self, chunk: Tensor) -> Tensor:
         message = "onestep_flow produced a non-finite action chunk (NaN or inf)"

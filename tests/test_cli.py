@@ -686,7 +686,13 @@ def test_colon_suffix_evaluates_the_same_run_with_the_students_or_the_emas_weigh
     assert (both.run, both.num_inference_steps) == ("onestep_flow_distill_w500_l1", 10)
     assert dict(both.eval_config) == {"noise_scale": 0.0, "use_ema_for_inference": False}
     assert resolve_method("fm10:student").run == "fm"
+    episode = resolve_method("onestep_flow:student:episode~0.5")
+    assert (episode.run, episode.train_flags) == (plain.run, resolve_method("onestep_flow").train_flags)
+    assert dict(episode.eval_config) == {"noise_scale": 0.5, "use_ema_for_inference": False, "episode_noise": True}
+    assert dict(resolve_method("onestep_flow:episode").eval_config) == {"episode_noise": True}
     for bad, message in [("act:student", "not an onestep_flow method"), ("diffusion_win_ddim10:student", "not an onestep_flow method"),
-                         ("onestep_flow:teacher", "names the weights that act"), ("onestep_flow:", "names the weights that act")]:
+                         ("act_default:episode", "not an onestep_flow method"),
+                         ("onestep_flow:student:ema", "the same field twice"),
+                         ("onestep_flow:teacher", "names how the run acts"), ("onestep_flow:", "names how the run acts")]:
         with pytest.raises(ValueError, match=message):
             resolve_method(bad)

@@ -122,6 +122,7 @@ def test_delta_indices():
         ("on_nonfinite_action", "ignore"),
         ("noise_scale", -0.1),
         ("noise_scale", float("inf")),
+        ("episode_noise", "yes"),
         ("optimizer_lr", float("nan")),
         ("point_cloud_encoder", "pointnet"),
         ("point_cloud_num_points", 0),

@@ -720,3 +720,29 @@ def test_consistency_loss_l1_regresses_the_consistency_part_with_absolute_error(
     assert infos["l1"]["loss_rcaf"] == pytest.approx(losses.masked_mean((p1 - t1).abs(), m1).mean().item(), rel=1e-5)
     assert infos["l2"]["loss_rcaf"] == pytest.approx(losses.masked_mean((p2 - t2).square(), m2).mean().item(), rel=1e-5)
     assert infos["l1"]["loss_rcaf"] != pytest.approx(infos["l2"]["loss_rcaf"])
+
+
+def test_episode_noise_starts_every_chunk_of_an_episode_from_the_same_noise(features):
+    frame = single_frame(2)
+
+    def two_chunks(policy):
+        steps = policy.config.n_action_steps
+        actions = torch.stack([policy.select_action(frame) for _ in range(2 * steps)], dim=1)
+        return actions[:, :steps], actions[:, steps:]
+
+    fresh = make_policy(features).eval()
+    randomise_heads(fresh)
+    first, second = two_chunks(fresh)
+    assert not torch.allclose(first, second)  # a new draw per chunk: the same frame, another chunk
+
+    kept = make_policy(features, episode_noise=True, noise_scale=0.5).eval()
+    kept.load_state_dict(fresh.state_dict())
+    torch.manual_seed(5)
+    first, second = two_chunks(kept)
+    torch.testing.assert_close(first, second)  # the same frame and the same x0: the same chunk
+    torch.manual_seed(5)
+    expected = kept.predict_action_chunk(frame, noise=0.5 * torch.randn(2, kept.config.horizon, ACTION_DIM))
+    torch.testing.assert_close(first, expected)  # noise_scale applies to the episode's draw
+    kept.reset()
+    after_reset, _ = two_chunks(kept)
+    assert not torch.allclose(after_reset, first)  # the next episode draws its own

@@ -110,7 +110,12 @@ SHORT_RUN_LR = 2e-4
 # runs; a short run uses ten times that, below onestep_flow's SHORT_RUN_LR, which it reaches after a warm-up.
 ACT_SHORT_RUN_LR = 1e-4
 # The weights an onestep_flow run acts with at evaluation (`use_ema_for_inference`), by the name after ':'.
-ACTING_WEIGHTS = {"ema": True, "student": False}
+# The ':' options of a method name: config fields set at evaluation only (one run, acted on several ways).
+ACTING_OPTIONS = {
+    "ema": ("use_ema_for_inference", True),
+    "student": ("use_ema_for_inference", False),
+    "episode": ("episode_noise", True),
+}
 METHOD_HELP = (
     "onestep_flow (the config's defaults, 1 NFE: the distillation recipe with absolute error and a 500-step "
     "warm-up, DEFAULT_OBJECTIVE, since 2026-12-17; the paper's objective before), onestep_flow_paper (the paper's objective and schedule, "
@@ -131,7 +136,8 @@ METHOD_HELP = (
     "pass), act_default (the same with ACT's chunking 100/100); append @N to evaluate at N NFE instead; ~S (onestep_flow methods) evaluates the same run with its acting noise scaled by S "
     "(noise_scale, e.g. onestep_flow~0 acts deterministically), before any @N; :student (onestep_flow methods) "
     "evaluates the same run acting with the student's weights instead of the EMA's (use_ema_for_inference=false; "
-    ":ema the EMA's), before any ~S"
+    ":ema the EMA's), :episode with one noise draw per episode (episode_noise=true); ':' parts combine "
+    "(onestep_flow:student:episode), before any ~S"
 )
 
 
@@ -166,7 +172,8 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         raise ValueError(f"Unknown model size {size!r}; expected one of {sorted(SIZES)}.")
     base, at, nfe_text = name.strip().partition("@")
     base, tilde, scale_text = base.partition("~")
-    base, colon, weights = base.partition(":")
+    base, colon, options_text = base.partition(":")
+    options = options_text.split(":") if colon else []
     unsized: tuple[str, ...] = ()  # flags that stay the same at every size
     eval_config: tuple[tuple[str, object], ...] = ()
     teacher = None
@@ -179,11 +186,15 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
             noise_scale = float("nan")
         if not (math.isfinite(noise_scale) and noise_scale >= 0):
             raise ValueError(f"Method {name!r}: the part after '~' must be a noise scale >= 0 (noise_scale); got {scale_text!r}.")
-    if colon and weights not in ACTING_WEIGHTS:
-        raise ValueError(
-            f"Method {name!r}: the part after ':' names the weights that act, one of {sorted(ACTING_WEIGHTS)}; "
-            f"got {weights!r}."
-        )
+    for option in options:
+        if option not in ACTING_OPTIONS:
+            raise ValueError(
+                f"Method {name!r}: each ':' part names how the run acts, one of {sorted(ACTING_OPTIONS)}; "
+                f"got {option!r}."
+            )
+    fields = [ACTING_OPTIONS[option][0] for option in options]
+    if len(set(fields)) < len(fields):
+        raise ValueError(f"Method {name!r}: the ':' parts {options} set the same field twice.")
     if base == "onestep_flow":
         run, flags, nfe = "onestep_flow", ONESTEP_FLAGS, 1
     elif base == "onestep_flow_paper":
@@ -275,10 +286,8 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         method = replace(method, eval_config=(*method.eval_config, ("noise_scale", noise_scale)))
     if colon:
         if method.policy_type != "onestep_flow":
-            raise ValueError(f"Method {name!r}: ':' picks onestep_flow's acting weights; {base!r} is not an onestep_flow method.")
-        method = replace(
-            method, eval_config=(*method.eval_config, ("use_ema_for_inference", ACTING_WEIGHTS[weights]))
-        )
+            raise ValueError(f"Method {name!r}: ':' sets how onestep_flow acts; {base!r} is not an onestep_flow method.")
+        method = replace(method, eval_config=(*method.eval_config, *(ACTING_OPTIONS[o] for o in options)))
     return method
 
 
