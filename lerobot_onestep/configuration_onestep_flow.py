@@ -165,6 +165,9 @@ class OneStepFlowConfig(PreTrainedConfig):
             of a fresh draw per chunk (False, the default, as the paper and LeRobot's flow policies do).
             Not in the paper. On multimodal demonstrations a fresh draw per chunk re-chooses the route at
             every re-plan while the state is still ambiguous; the same x0 keeps choosing the same basin.
+            Measured on the wall task's three routes (docs/benchmarks.md, "What did not bring the left route
+            back"): no change (the rare route 1 of 50 rollouts against 0), so it stays off. For a real arm it
+            makes an episode's chunks start from one x0, so that re-plans differ only through the observation.
             An inference setting only, for any checkpoint (`--policy.episode_noise=true`); `noise_scale`
             applies to the drawn noise, and an explicit `noise=` argument to `select_action` is used as given.
         ema_decay: Decay beta of the EMA teacher. Paper: 0.9999.
