@@ -270,7 +270,10 @@ class OneStepFlowConfig(PreTrainedConfig):
         scheduler_decay_steps: Length of the cosine decay (scaled down for shorter runs); "cosine" only.
         scheduler_decay_lr: Learning rate at the end of the decay.
         scheduler_decay_fraction: Share of the run, at its end, over which "wsd" decays; 0 keeps the
-            peak to the end (a constant learning rate after the warm-up). Ignored by "cosine".
+            peak to the end (a constant learning rate after the warm-up). Ignored by "cosine". 0.3 sent
+            more of the wall task's rollouts down its rare route at 10,000 steps (route-share distance 0.19
+            against 0.26, two seeds) for 0.04 less success (docs/benchmarks.md, "A longer learning-rate
+            decay"); not the default until measured on more seeds and the unimodal tasks.
     """
 
     # Inputs / output structure.
