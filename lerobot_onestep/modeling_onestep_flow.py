@@ -362,9 +362,9 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         num_steps = self.config.num_inference_steps if num_steps is None else num_steps
         cond = model.encode(window)
         b = cond.shape[0]
-        shape = (b, self.config.horizon, self.config.action_feature.shape[0])
+        shape = self._chunk_shape(b)
         if noise is None:
-            x = self.config.noise_scale * torch.randn(shape, device=cond.device, dtype=cond.dtype)
+            x = self._draw_noise(b, cond.device, cond.dtype)
         else:
             if tuple(noise.shape) != shape:
                 raise ValueError(f"noise has shape {tuple(noise.shape)}; expected {shape}.")
@@ -417,12 +417,18 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         self._last_action = action
         return action
 
+    def _chunk_shape(self, batch_size: int) -> tuple[int, int, int]:
+        return (batch_size, self.config.horizon, self.config.action_feature.shape[0])
+
+    def _draw_noise(self, batch_size: int, device: torch.device, dtype: torch.dtype | None = None) -> Tensor:
+        """Acting noise x0 of standard deviation `noise_scale`, one chunk per batch element."""
+        return self.config.noise_scale * torch.randn(self._chunk_shape(batch_size), device=device, dtype=dtype)
+
     def _episode_start_noise(self, window: dict[str, Tensor]) -> Tensor:
         """This episode's x0 (`episode_noise`): drawn at its first chunk, then the same for every chunk."""
         if self._episode_noise is None:
             like = next(iter(window.values()))
-            shape = (like.shape[0], self.config.horizon, self.config.action_feature.shape[0])
-            self._episode_noise = self.config.noise_scale * torch.randn(shape, device=like.device)
+            self._episode_noise = self._draw_noise(like.shape[0], like.device)
         return self._episode_noise
 
     def _handle_nonfinite(self, chunk: Tensor) -> Tensor:

@@ -109,7 +109,6 @@ SHORT_RUN_LR = 2e-4
 # ACT trains at a constant learning rate (no schedule, no warm-up), 1e-5 by default for LeRobot's 100k-step
 # runs; a short run uses ten times that, below onestep_flow's SHORT_RUN_LR, which it reaches after a warm-up.
 ACT_SHORT_RUN_LR = 1e-4
-# The weights an onestep_flow run acts with at evaluation (`use_ema_for_inference`), by the name after ':'.
 # The ':' options of a method name: config fields set at evaluation only (one run, acted on several ways).
 ACTING_OPTIONS = {
     "ema": ("use_ema_for_inference", True),
