@@ -232,6 +232,17 @@ class OneStepFlowConfig(PreTrainedConfig):
             jumps between modes settles on one of them instead of their mean. MeanFlow keeps its own weighted
             squared error (`meanflow_loss_power`), so "l1" with `consistency_target="meanflow"` is refused: set
             `consistency_loss=l2` with it (`MEANFLOW_OBJECTIVE` does).
+        energy_weight: Weight of a distributional term on the one-step map (not in the paper;
+            `losses.energy_distance`): each observation of the consistency part is also queried at
+            (t_s, dt) = (0, 1) from `energy_draws` fresh noise draws, and the energy distance between the
+            student's one-step chunks and the teacher's targets for the same draws (the RCAF target, warm-up
+            included) is added to the loss with this weight. The paired regression alone lets a student that
+            cannot place the boundary between two routes in noise space give the noise it cannot resolve to the
+            majority route; the energy distance charges for the route's missing share instead. 0 (the default):
+            off. Needs `use_rcaf` and `consistency_target="rcaf"`. Each draw adds one chunk to the teacher's
+            target calls and to the student's batched call.
+        energy_draws: Noise draws per observation for `energy_weight` (an integer >= 2: the term compares the
+            student's draws with each other). Default 2. Ignored while `energy_weight` is 0.
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
             variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.
@@ -342,6 +353,8 @@ class OneStepFlowConfig(PreTrainedConfig):
     rcaf_query_fraction: float = DEFAULT_OBJECTIVE["rcaf_query_fraction"]
     teacher_path: str | None = None
     consistency_loss: str = DEFAULT_OBJECTIVE["consistency_loss"]
+    energy_weight: float = 0.0
+    energy_draws: int = 2
     meanflow_velocity: str = "model"
     meanflow_loss_power: float = 1.0
     freq_weight: float = 0.2
@@ -515,6 +528,15 @@ class OneStepFlowConfig(PreTrainedConfig):
             f"one of {CONSISTENCY_DISTANCES}, and 'l2' with consistency_target='meanflow' (MeanFlow weights its own "
             "squared error; the default is 'l1', so set --policy.consistency_loss=l2 with it)",
         )
+        check(
+            "energy_weight",
+            is_real(self.energy_weight)
+            and self.energy_weight >= 0
+            and (self.energy_weight == 0 or (self.use_rcaf and self.consistency_target == "rcaf")),
+            "a number >= 0, and 0 unless use_rcaf=True and consistency_target='rcaf' (the term compares the "
+            "one-step map with the RCAF target)",
+        )
+        check("energy_draws", is_int(self.energy_draws) and self.energy_draws >= 2, "an integer >= 2")
         check("meanflow_velocity", self.meanflow_velocity in MEANFLOW_VELOCITIES, f"one of {MEANFLOW_VELOCITIES}")
         check("meanflow_loss_power", is_real(self.meanflow_loss_power) and self.meanflow_loss_power >= 0, "a number >= 0")
         check("cfm_negatives", self.cfm_negatives in CFM_NEGATIVES, f"one of {CFM_NEGATIVES}")

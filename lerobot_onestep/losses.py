@@ -344,6 +344,74 @@ def rcaf_loss(v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None, *, 
     return masked_mean(error.square() if distance == "l2" else error.abs(), valid).mean()
 
 
+# ========= Energy distance: the one-step map's chunks against the teacher's, per observation ============
+
+
+def energy_distance(samples: Tensor, reference: Tensor, valid: Tensor | None = None) -> Tensor:
+    """Energy distance between two sets of action chunks drawn for each observation (not in the paper).
+
+    For each group g (one observation), ``samples[g]`` holds M chunks of one distribution (the student's
+    one-step map from M noise draws) and ``reference[g]`` N chunks of another (the teacher's), and
+
+        D^2 = 2 E||X - Y|| - E||X - X'|| - E||Y - Y'||       (Szekely and Rizzo's energy distance)
+
+    with each expectation over the group's pairs, E||X - X'|| and E||Y - Y'|| over distinct pairs only (the
+    unbiased U-statistic, so a single estimate can be slightly negative). ||.|| is the RMS distance over the
+    chunk's real elements, a scaled Euclidean norm, so D^2 >= 0 in expectation with equality only when the two
+    distributions are the same. Unlike a paired regression onto each noise draw's teacher target, it is not
+    won by sending noise the student cannot place to the majority's mode: a set that drops a mode of the
+    reference pays for it through the first term, a set that blends the modes through the second. Only
+    ``samples`` should carry gradient; the last term is a constant that makes the value an estimate of D^2.
+
+    Args:
+        samples: (G, M, H, D) chunks, M >= 2 per group.
+        reference: (G, N, H, D) chunks, N >= 1 per group (N >= 2 for the last term; it is 0 for N = 1).
+        valid: optional (G, H) mask of the group's real horizon steps (the observation's, shared by its chunks).
+
+    Returns:
+        A scalar, the mean of the per-group estimates.
+    """
+    if samples.dim() != 4 or reference.dim() != 4:
+        raise ValueError(
+            f"samples and reference must have shape (G, M, H, D), got {tuple(samples.shape)} and "
+            f"{tuple(reference.shape)}"
+        )
+    if samples.shape[0] != reference.shape[0] or samples.shape[2:] != reference.shape[2:]:
+        raise ValueError(
+            f"samples and reference must share G, H and D, got {tuple(samples.shape)} and {tuple(reference.shape)}"
+        )
+    if samples.shape[1] < 2:
+        raise ValueError(f"samples needs M >= 2 chunks per group for E||X - X'||, got shape {tuple(samples.shape)}")
+    groups, _, horizon, dim = samples.shape
+    if valid is None:
+        weights = samples.new_ones(groups, horizon)
+    else:
+        if valid.shape != (groups, horizon):
+            raise ValueError(f"valid must have shape (G, H) = {(groups, horizon)}, got shape {tuple(valid.shape)}")
+        weights = valid.to(samples.dtype)
+    # Per group: the mean over its real elements of a squared difference, as an RMS distance.
+    count = (weights.sum(dim=1) * dim).clamp_min(1.0)[:, None, None]
+    mask = weights[:, None, None, :, None]
+
+    def rms_distances(a: Tensor, b: Tensor) -> Tensor:
+        diff = torch.where(mask > 0, a[:, :, None] - b[:, None, :], torch.zeros((), dtype=a.dtype, device=a.device))
+        # The small constant keeps the gradient finite where two chunks coincide.
+        return (diff.square().sum(dim=(-2, -1)) / count + 1e-12).sqrt()
+
+    def mean_distinct(pairwise: Tensor) -> Tensor:
+        n = pairwise.shape[1]
+        if n < 2:
+            return pairwise.new_zeros(groups)
+        off_diagonal = ~torch.eye(n, dtype=torch.bool, device=pairwise.device)
+        return pairwise[:, off_diagonal].mean(dim=1)
+
+    cross = rms_distances(samples, reference).mean(dim=(1, 2))
+    within_samples = mean_distinct(rms_distances(samples, samples))
+    with torch.no_grad():
+        within_reference = mean_distinct(rms_distances(reference, reference))
+    return (2 * cross - within_samples - within_reference).mean()
+
+
 # ========= MeanFlow: the average-velocity identity ============
 
 

@@ -504,6 +504,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         # 4. Consistency part: the teacher's target for the span-conditioned velocity (Algorithm 1).
         # (No extra key in `info` for it: lerobot-train reduces its metrics across ranks by name.)
         info: dict[str, float] = {}
+        n_energy = 0
         if use_consistency:
             x0_c, x1_c = x0[cons], x1[cons]
             n_cons = b - n_flow
@@ -522,6 +523,17 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                 at_query = torch.rand(n_cons, generator=gen, device=device) < cfg.rcaf_query_fraction
                 span = torch.where(at_query, torch.ones_like(span), span)
                 t_s = torch.where(at_query, torch.zeros_like(t_s), t_s)
+            if cfg.energy_weight > 0:
+                # The energy term's chunks: each observation of the part again, from `energy_draws` fresh noise
+                # draws at the query point (0, 1), appended to the part so that they share its target calls
+                # (drawn last, so that the rest of the step is the same with the term or without it).
+                n_energy = n_cons * cfg.energy_draws
+                repeat = torch.arange(n_cons, device=device).repeat_interleave(cfg.energy_draws)
+                x0_e = torch.randn((n_energy, *x1.shape[1:]), generator=gen, device=device, dtype=x1.dtype)
+                x0_c, x1_c = torch.cat([x0_c, x0_e]), torch.cat([x1_c, x1_c[repeat]])
+                teacher_cond = torch.cat([teacher_cond, teacher_cond[repeat]])
+                span = torch.cat([span, torch.ones(n_energy, device=device)])
+                t_s = torch.cat([t_s, torch.zeros(n_energy, device=device)])
             if cfg.consistency_target == "meanflow":
                 # The jvp goes through the teacher (the EMA), not the student under stop-gradient as in
                 # MeanFlow: the target is built from the network's own derivative, and the EMA's lag keeps it
@@ -572,7 +584,10 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                 target_weight = self.consistency_target_weight()
                 v_target_c = torch.lerp(x1_c - x0_c, v_target_c, target_weight)
                 info["consistency_target_weight"] = target_weight
-            inputs_x.append(x_s), inputs_t.append(t_s), inputs_dt.append(span), inputs_cond.append(cond[cons])
+            cond_c = cond[cons]
+            if n_energy:
+                cond_c = torch.cat([cond_c, cond_c[repeat]])
+            inputs_x.append(x_s), inputs_t.append(t_s), inputs_dt.append(span), inputs_cond.append(cond_c)
 
         # 5. All student calls (t_a, t_b, t_s) as one batched DiTX call.
         v_all = self.model.velocity(
@@ -606,7 +621,16 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             info["dtfc_alpha_curr"] = alpha_curr
 
         if use_consistency:
-            v_s = v_all[-(b - n_flow) :]
+            v_s = v_all[n_flow * (2 if cfg.use_dtfc else 1) :]
+            if n_energy:
+                # One-step chunks x0 + 1 * v(x0, 0, 1) against the teacher's for the same draws, per observation.
+                shape = (n_cons, cfg.energy_draws, *x1.shape[1:])
+                student_chunks = (x_s[n_cons:] + v_s[n_cons:]).reshape(shape)
+                teacher_chunks = (x_s[n_cons:] + v_target_c[n_cons:]).reshape(shape)
+                loss_energy = losses.energy_distance(student_chunks, teacher_chunks, valid=valid[cons])
+                total = total + cfg.energy_weight * loss_energy
+                info["loss_energy"] = loss_energy.item()
+                v_s, v_target_c = v_s[:n_cons], v_target_c[:n_cons]
             if cfg.consistency_target == "meanflow":
                 loss_cons = losses.meanflow_loss(v_s, v_target_c, valid=valid[cons], power=cfg.meanflow_loss_power)
             else:

@@ -123,6 +123,10 @@ def test_delta_indices():
         ("noise_scale", -0.1),
         ("noise_scale", float("inf")),
         ("episode_noise", "yes"),
+        ("energy_weight", -0.5),
+        ("energy_weight", float("nan")),
+        ("energy_draws", 1),
+        ("energy_draws", 2.5),
         ("optimizer_lr", float("nan")),
         ("point_cloud_encoder", "pointnet"),
         ("point_cloud_num_points", 0),
@@ -150,6 +154,16 @@ def test_consistency_loss_l1_is_refused_with_meanflow():
     with pytest.raises(OneStepFlowConfigError, match="set --policy.consistency_loss=l2"):
         OneStepFlowConfig(consistency_target="meanflow")
     assert OneStepFlowConfig(consistency_target="meanflow", consistency_loss="l2").consistency_loss == "l2"
+
+
+def test_energy_term_is_off_by_default_and_needs_the_rcaf_target():
+    cfg = OneStepFlowConfig()
+    assert (cfg.energy_weight, cfg.energy_draws) == (0.0, 2)
+    assert OneStepFlowConfig(energy_weight=1.0, energy_draws=4).energy_draws == 4
+    with pytest.raises(OneStepFlowConfigError, match="energy_weight.*consistency_target='rcaf'"):
+        OneStepFlowConfig(energy_weight=1.0, consistency_target="maniflow")
+    with pytest.raises(OneStepFlowConfigError, match="energy_weight.*use_rcaf=True"):
+        OneStepFlowConfig(energy_weight=1.0, use_rcaf=False, use_dtfc=False, use_cfm=False)
 
 
 def test_default_objective_is_the_distillation_recipe_with_absolute_error_and_a_warm_up():

@@ -18,6 +18,7 @@ from lerobot_onestep.losses import (
     dct_ii,
     dct_matrix,
     dtfc_loss,
+    energy_distance,
     flow_matching_loss,
     maniflow_target,
     masked_mean,
@@ -867,3 +868,89 @@ def test_meanflow_loss_weights_each_sample_by_its_detached_error() -> None:
     assert per_sample_mse[2] > 50 * per_sample_mse[0] and per_sample[2] < per_sample[0]
     with pytest.raises(ValueError, match="power"):
         meanflow_loss(v_pred, v_target, power=-1.0)
+
+
+# ========= energy distance =========
+
+
+def _energy_by_loops(samples, reference, valid):
+    """The energy distance of one group, by explicit loops over its pairs (RMS distance on real steps)."""
+    real = valid.bool()
+
+    def dist(a, b):
+        return (a[real] - b[real]).square().mean().sqrt()
+
+    m, n = len(samples), len(reference)
+    cross = sum(dist(x, y) for x in samples for y in reference) / (m * n)
+    within_x = sum(dist(samples[i], samples[j]) for i in range(m) for j in range(m) if i != j) / (m * (m - 1))
+    within_y = sum(dist(reference[i], reference[j]) for i in range(n) for j in range(n) if i != j) / (n * (n - 1))
+    return 2 * cross - within_x - within_y
+
+
+def test_energy_distance_matches_its_formula_per_group_on_the_real_steps() -> None:
+    g = torch.Generator().manual_seed(0)
+    samples = torch.randn(3, 4, 5, 2, generator=g)
+    reference = torch.randn(3, 3, 5, 2, generator=g) + 0.5
+    valid = torch.ones(3, 5, dtype=torch.bool)
+    valid[1, 3:] = False
+    # Padded steps hold values that would dominate every distance if they counted.
+    samples[1, :, 3:] = 1e6
+    reference[1, :, 3:] = -1e6
+    expected = torch.stack([_energy_by_loops(samples[i], reference[i], valid[i]) for i in range(3)]).mean()
+    torch.testing.assert_close(energy_distance(samples, reference, valid), expected)
+    # A hand case: one step, one dimension, samples {0, 2} against {1, 3}: 2 * 1.5 - 2 - 2.
+    hand = energy_distance(torch.tensor([0.0, 2.0]).view(1, 2, 1, 1), torch.tensor([1.0, 3.0]).view(1, 2, 1, 1))
+    torch.testing.assert_close(hand, torch.tensor(-1.0), atol=1e-5, rtol=0)
+
+
+def test_energy_distance_charges_a_dropped_mode_and_a_blend_but_not_the_modes_shares() -> None:
+    # The teacher's chunks for one observation: a quarter on route -1 (the minority), the rest on +1.
+    g = torch.Generator().manual_seed(1)
+    n = 400
+    reference = torch.where(torch.arange(n) < n // 4, -1.0, 1.0).view(1, n, 1, 1) + 0.05 * torch.randn(1, n, 8, 2, generator=g)
+    def route_set(share_left: float) -> Tensor:
+        left = int(share_left * n)
+        return torch.where(torch.arange(n) < left, -1.0, 1.0).view(1, n, 1, 1) + 0.05 * torch.randn(1, n, 8, 2, generator=g)
+
+    matching, thinned, dropped = route_set(0.25), route_set(0.08), route_set(0.0)
+    blended = 0.5 + 0.05 * torch.randn(1, n, 8, 2, generator=g)  # the routes' mean
+    d = {name: energy_distance(x, reference).item() for name, x in
+         {"matching": matching, "thinned": thinned, "dropped": dropped, "blended": blended}.items()}
+    assert abs(d["matching"]) < 0.02
+    assert d["matching"] < d["thinned"] < d["dropped"]
+    assert d["blended"] > d["thinned"]
+
+
+def test_energy_distance_gradient_moves_a_collapsed_set_onto_the_missing_mode() -> None:
+    # Free chunks, all started on the majority route, follow the term's gradient alone.
+    g = torch.Generator().manual_seed(2)
+    reference = torch.tensor([-1.0, 1.0, 1.0, 1.0]).view(1, 4, 1, 1).expand(1, 4, 4, 1).clone()
+    samples = (1.0 + 0.01 * torch.randn(1, 8, 4, 1, generator=g)).requires_grad_(True)
+    optimiser = torch.optim.SGD([samples], lr=0.5)
+    for _ in range(300):
+        optimiser.zero_grad()
+        energy_distance(samples, reference).backward()
+        optimiser.step()
+    route = samples.detach().mean(dim=(2, 3)).flatten()
+    assert int((route < -0.5).sum()) == 2  # a quarter of 8, as in the reference
+    assert int((route > 0.5).sum()) == 6
+
+
+def test_energy_distance_gradient_reaches_samples_only_and_bad_shapes_are_refused() -> None:
+    samples = torch.randn(2, 3, 4, 2, requires_grad=True)
+    reference = torch.randn(2, 2, 4, 2, requires_grad=True)
+    energy_distance(samples, reference).backward()
+    assert samples.grad is not None and torch.isfinite(samples.grad).all()
+    # Only the constant term is computed without gradient; the cross term does carry one to the reference,
+    # which the policy passes detached.
+    coincident = torch.zeros(1, 2, 4, 2, requires_grad=True)
+    energy_distance(coincident, torch.ones(1, 1, 4, 2)).backward()
+    assert torch.isfinite(coincident.grad).all()
+    with pytest.raises(ValueError, match="M >= 2"):
+        energy_distance(torch.randn(2, 1, 4, 2), reference.detach())
+    with pytest.raises(ValueError, match="share G, H and D"):
+        energy_distance(torch.randn(3, 2, 4, 2), reference.detach())
+    with pytest.raises(ValueError, match=r"\(G, M, H, D\)"):
+        energy_distance(torch.randn(2, 4, 2), reference.detach())
+    with pytest.raises(ValueError, match="valid must have shape"):
+        energy_distance(samples.detach(), reference.detach(), valid=torch.ones(2, 3, dtype=torch.bool))

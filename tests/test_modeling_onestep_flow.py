@@ -722,6 +722,49 @@ def test_consistency_loss_l1_regresses_the_consistency_part_with_absolute_error(
     assert infos["l1"]["loss_rcaf"] != pytest.approx(infos["l2"]["loss_rcaf"])
 
 
+def test_energy_term_compares_the_one_step_map_with_the_teachers_chunks_per_observation(state_features, monkeypatch):
+    batch = make_batch(batch_size=8, with_image=False)
+    calls = []
+    real = losses.energy_distance
+
+    def spy(samples, reference, valid=None):
+        value = real(samples, reference, valid)
+        calls.append((samples, reference, valid, value))
+        return value
+
+    monkeypatch.setattr(losses, "energy_distance", spy)
+    runs = {}
+    for weight in (0.0, 2.0):
+        policy = make_policy(state_features, energy_weight=weight, energy_draws=3).train()
+        randomise_heads(policy)
+        policy.optimizer_step.fill_(1000)  # past the warm-up: the teacher's own target
+        sizes, io = [], {}
+        policy.model.ditx.register_forward_pre_hook(lambda m, a: sizes.append(a[0].shape[0]))
+        policy.model.ditx.register_forward_hook(lambda m, a, out: io.update(x=a[0], t=a[1], dt=a[2], v=out))
+        teacher = count_calls(policy.ema_model.ditx)
+        runs[weight] = (*policy.forward(batch), sizes, io, teacher[0])
+    (loss0, info0, sizes0, _, teacher0), (loss2, info2, sizes2, io, teacher2) = runs[0.0], runs[2.0]
+    assert len(calls) == 1 and "loss_energy" not in info0
+    samples, reference, valid, value = calls[0]
+    # 6 flow samples at t_a and t_b + the 2-sample consistency part + 3 draws for each of its 2 observations,
+    # still one student call; the draws join the teacher's target calls instead of adding calls.
+    assert sizes0 == [6 + 6 + 2] and sizes2 == [6 + 6 + 2 + 6]
+    assert teacher0 == teacher2
+    # The rest of the step is unchanged (the draws come last), and the term is added with its weight.
+    assert info2["loss_rcaf"] == pytest.approx(info0["loss_rcaf"], rel=1e-6)
+    torch.testing.assert_close(loss2, loss0 + 2.0 * value)
+    assert info2["loss_energy"] == pytest.approx(value.item())
+    # The student's chunks are its one-step map x0 + v(x0, 0, 1) from the draws, grouped per observation,
+    # the teacher's carry no gradient, and the groups' masks are their observations' real steps.
+    assert samples.shape == reference.shape == (2, 3, policy.config.horizon, ACTION_DIM)
+    draws = slice(14, 20)
+    assert torch.equal(io["t"][draws], torch.zeros(6)) and torch.equal(io["dt"][draws], torch.ones(6))
+    torch.testing.assert_close(samples.detach().reshape(6, *samples.shape[2:]), (io["x"] + io["v"])[draws])
+    assert samples.requires_grad and not reference.requires_grad
+    assert not torch.equal(reference[:, 0], reference[:, 1])  # fresh noise per draw
+    assert torch.equal(valid, ~batch["action_is_pad"][6:])
+
+
 def test_episode_noise_starts_every_chunk_of_an_episode_from_the_same_noise(features):
     frame = single_frame(2)
 
