@@ -282,9 +282,10 @@ class OneStepFlowConfig(PreTrainedConfig):
         scheduler_decay_lr: Learning rate at the end of the decay.
         scheduler_decay_fraction: Share of the run, at its end, over which "wsd" decays; 0 keeps the
             peak to the end (a constant learning rate after the warm-up). Ignored by "cosine". 0.3 sent
-            more of the wall task's rollouts down its rare route at 10,000 steps (route-share distance 0.19
-            against 0.26, two seeds) for 0.04 less success (docs/benchmarks.md, "A longer learning-rate
-            decay"); not the default until measured on more seeds and the unimodal tasks.
+            more of the wall task's rollouts down its rare route at 10,000 steps (route-share distance 0.17
+            against 0.23, three seeds) for 0.03 less success (docs/benchmarks.md, "A longer learning-rate
+            decay"); not the default: still above the 0.15 the benchmark asks for, and unmeasured on the
+            unimodal tasks.
     """
 
     # Inputs / output structure.
