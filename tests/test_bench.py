@@ -87,6 +87,16 @@ def test_objective_cost_times_further_recipes_beside_the_two_objectives():
         run_objective_cost(sizes={"tiny": TINY_MODEL}, recipes=("bogus",), verbose=False)
 
 
+def test_objective_cost_of_the_energy_term_keeps_the_distillation_recipes_teacher_calls():
+    result = run_objective_cost(
+        sizes={"tiny": TINY_MODEL}, batch_size=8, steps=1, warmup=0, verbose=False, recipes=("distill", "energy")
+    )
+    entry = result["sizes"]["tiny"]
+    # Its draws join the 10 teacher calls of the distillation target, and add FLOPs for their chunks.
+    assert entry["breakdown_ms"]["energy"]["teacher_ditx_calls"] == entry["breakdown_ms"]["distill"]["teacher_ditx_calls"] == 10
+    assert entry["flop_ratio_over_plain"]["energy"] > entry["flop_ratio_over_plain"]["distill"]
+
+
 def test_objective_cost_with_camera_runs():
     result = run_objective_cost(sizes={"tiny": TINY_MODEL}, batch_size=4, steps=1, warmup=0, image=True, verbose=False)
     assert result["features"]["camera"] == "84x84"

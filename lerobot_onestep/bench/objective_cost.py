@@ -28,7 +28,7 @@ import torch
 
 from lerobot.utils.constants import ACTION
 
-from ..configuration_onestep_flow import DISTILL_OBJECTIVE, PAPER_OBJECTIVE
+from ..configuration_onestep_flow import DEFAULT_OBJECTIVE, DISTILL_OBJECTIVE, PAPER_OBJECTIVE
 from ..modeling_onestep_flow import OneStepFlowPolicy
 from . import (
     SizeSpec,
@@ -52,6 +52,9 @@ RECIPES = {
     # The distillation recipe (`DISTILL_OBJECTIVE`): 1 + 9 instantaneous teacher calls on the consistency
     # part (with absolute error, `consistency_loss=l1`, it costs the same).
     "distill": {**FULL_OBJECTIVE, **DISTILL_OBJECTIVE},
+    # The config's default objective with the energy term (`energy_weight`): its 2 draws per observation of
+    # the consistency part join the teacher's 10 calls and the student's one call.
+    "energy": {**FULL_OBJECTIVE, **DEFAULT_OBJECTIVE, "energy_weight": 1.0},
 }
 TARGET_RATIO = 2.0
 STATE_DIM, ACTION_DIM, IMAGE_SHAPE = 39, 4, (3, 84, 84)
