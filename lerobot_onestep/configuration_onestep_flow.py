@@ -284,8 +284,8 @@ class OneStepFlowConfig(PreTrainedConfig):
             peak to the end (a constant learning rate after the warm-up). Ignored by "cosine". 0.3 sent
             more of the wall task's rollouts down its rare route at 10,000 steps (route-share distance 0.17
             against 0.23, three seeds) for 0.03 less success (docs/benchmarks.md, "A longer learning-rate
-            decay"); not the default: still above the 0.15 the benchmark asks for, and unmeasured on the
-            unimodal tasks.
+            decay"); not the default: still above the 0.15 the benchmark asks for, and the point mass lost
+            0.07 with it (0.87 against 0.94, one seed).
     """
 
     # Inputs / output structure.
