@@ -84,7 +84,8 @@ def _check_spans(x0: Tensor, x1: Tensor, t_start: Tensor, span: Tensor, *, allow
 
 
 def _apply_valid(values: Tensor, valid: Tensor | None) -> Tensor:
-    """Zero the padded horizon steps of a (B, H, D) tensor (no-op when ``valid`` is None)."""
+    """Zero the padded horizon steps of a (B, H, D) tensor (no-op when ``valid`` is None); ``valid`` of shape
+    (B, 1, H) does the same for each of a (B, M, H, D) tensor's M chunks."""
     if valid is None:
         return values
     mask = valid.to(values.dtype).unsqueeze(-1)
@@ -389,12 +390,14 @@ def energy_distance(samples: Tensor, reference: Tensor, valid: Tensor | None = N
         if valid.shape != (groups, horizon):
             raise ValueError(f"valid must have shape (G, H) = {(groups, horizon)}, got shape {tuple(valid.shape)}")
         weights = valid.to(samples.dtype)
+    # A group's chunks share its mask, so zeroing the padded steps of each set once (the (G, 1, H) mask
+    # broadcasts over the chunks) leaves only the real steps in every pairwise difference.
+    samples, reference = _apply_valid(samples, weights[:, None]), _apply_valid(reference, weights[:, None])
     # Per group: the mean over its real elements of a squared difference, as an RMS distance.
     count = (weights.sum(dim=1) * dim).clamp_min(1.0)[:, None, None]
-    mask = weights[:, None, None, :, None]
 
     def rms_distances(a: Tensor, b: Tensor) -> Tensor:
-        diff = torch.where(mask > 0, a[:, :, None] - b[:, None, :], torch.zeros((), dtype=a.dtype, device=a.device))
+        diff = a[:, :, None] - b[:, None, :]
         # The small constant keeps the gradient finite where two chunks coincide.
         return (diff.square().sum(dim=(-2, -1)) / count + 1e-12).sqrt()
 

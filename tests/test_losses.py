@@ -936,7 +936,7 @@ def test_energy_distance_gradient_moves_a_collapsed_set_onto_the_missing_mode() 
     assert int((route > 0.5).sum()) == 6
 
 
-def test_energy_distance_gradient_reaches_samples_only_and_bad_shapes_are_refused() -> None:
+def test_energy_distance_gradient_is_finite_and_bad_shapes_are_refused() -> None:
     samples = torch.randn(2, 3, 4, 2, requires_grad=True)
     reference = torch.randn(2, 2, 4, 2, requires_grad=True)
     energy_distance(samples, reference).backward()
