@@ -625,6 +625,10 @@ def test_two_stage_method_trains_its_fm_teacher_first_and_points_the_student_at_
                      ("onestep_flow_2stage", 20, [f"--policy.teacher_path={teacher}"])]
     assert [(r["method"], r["step"]) for r in rows] == [("onestep_flow_2stage", 10), ("onestep_flow_2stage", 20)]
     assert resolve_method("onestep_flow_2stage").teacher == "fm10"
+    # The distillation recipe's suffixes give the two-stage student its own run and keep the fm teacher.
+    suffixed = resolve_method("onestep_flow_2stage_w500_l1")
+    assert (suffixed.run, suffixed.teacher) == ("onestep_flow_2stage_w500_l1", "fm10")
+    assert resolve_method("onestep_flow_distill_w500_l1").teacher is None
 
     # Listed beside its teacher, the fm run is evaluated at each step and trained only once.
     calls.clear()
@@ -644,6 +648,7 @@ def test_two_stage_method_trains_its_fm_teacher_first_and_points_the_student_at_
         ("onestep_flow_2stage", "DISTILL_OBJECTIVE"),
         # The candidate measured before it became the default names the default's fields and values.
         ("onestep_flow_distill_w500_l1", "DEFAULT_OBJECTIVE"),
+        ("onestep_flow_2stage_w500_l1", "DEFAULT_OBJECTIVE"),
     ],
 )
 def test_named_recipe_methods_train_exactly_the_config_modules_recipe(method, recipe):

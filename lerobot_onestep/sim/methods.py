@@ -37,11 +37,10 @@ def policy_flags(fields: dict) -> tuple[str, ...]:
 
 # The named recipes of the config module, as flags, so that each row keeps its meaning whatever the defaults:
 # the paper's RCAF target, loss and cosine schedule (`PAPER_OBJECTIVE`); the flow-map and distillation
-# recipes (`FLOWMAP_OBJECTIVE`, `DISTILL_OBJECTIVE`; `_l1` names the distillation recipe with absolute error);
+# recipes (`FLOWMAP_OBJECTIVE`; `DISTILL_OBJECTIVE`, whose rows build its flags with their suffixes);
 # MeanFlow's target (`MEANFLOW_OBJECTIVE`). The last three train on the config's schedule.
 PAPER_RCAF_FLAGS = policy_flags(PAPER_OBJECTIVE)
 FLOWMAP_RCAF_FLAGS = policy_flags(FLOWMAP_OBJECTIVE)
-DISTILL_RCAF_FLAGS = policy_flags(DISTILL_OBJECTIVE)
 # All three switches off: plain conditional flow matching over the whole batch (paper Eq. 3).
 PLAIN_FM_FLAGS = ("--policy.use_rcaf=false", "--policy.use_dtfc=false", "--policy.use_cfm=false")
 ABLATION_SWITCHES = {"+rcaf": "use_rcaf", "+dtfc": "use_dtfc", "+cfm": "use_cfm"}
@@ -124,7 +123,8 @@ METHOD_HELP = (
     "NN% of the consistency part at the query point instead of 25%; _wNNN warms its target up from x1 - x0 over "
     "NNN steps, --policy.consistency_warmup_steps; _l1 regresses it with absolute error, --policy.consistency_loss=l1), onestep_flow_2stage (two-stage "
     "distillation: the distillation recipe with the task's finished fm run, trained first for --steps steps, as "
-    "its frozen teacher and initial weights; its steps count the student's only), onestep_flow_meanflow (MeanFlow's "
+    "its frozen teacher and initial weights; its steps count the student's only; it takes onestep_flow_distill's "
+    "_qNN / _wNNN / _l1 suffixes, e.g. onestep_flow_2stage_w500_l1 for the default's objective), onestep_flow_meanflow (MeanFlow's "
     "average-velocity target, the EMA teacher's instantaneous velocity, query coverage; onestep_flow_meanflow_data "
     "with the sample's x1 - x0 instead, as MeanFlow and MP1), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
     "consistency target, 1 NFE), +rcaf / +dtfc / +cfm (plain FM plus one of the paper's terms, 1 NFE), -rcaf / "
@@ -200,26 +200,27 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         run, flags, nfe = "onestep_flow_paper", (*ONESTEP_FLAGS, *PAPER_RCAF_FLAGS), 1
     elif base == "onestep_flow_flowmap":
         run, flags, nfe = "onestep_flow_flowmap", (*ONESTEP_FLAGS, *FLOWMAP_RCAF_FLAGS), 1
-    elif match := re.fullmatch(r"onestep_flow_distill(?:_q(\d+))?(?:_w(\d+))?(_l1)?", base):
-        # The suffixes override fields of the recipe (each keeps its place among the recipe's flags).
+    elif match := re.fullmatch(r"onestep_flow_(distill|2stage)(?:_q(\d+))?(?:_w(\d+))?(_l1)?", base):
+        # The suffixes override fields of the recipe (each keeps its place among the recipe's flags). The
+        # two-stage student trains the same recipe against the task's finished fm run as its frozen teacher.
         recipe = dict(DISTILL_OBJECTIVE)
-        if match.group(1) is not None:
-            share = int(match.group(1))
+        if match.group(2) is not None:
+            share = int(match.group(2))
             if not 0 <= share <= 100:
                 raise ValueError(f"Method {name!r}: the query share _qNN is a percentage in [0, 100]; got {share}.")
             recipe["rcaf_query_fraction"] = share / 100
-        if match.group(2) is not None:
-            recipe["consistency_warmup_steps"] = int(match.group(2))
-        if match.group(3):
+        if match.group(3) is not None:
+            recipe["consistency_warmup_steps"] = int(match.group(3))
+        if match.group(4):
             recipe["consistency_loss"] = "l1"
         run, flags, nfe = base, (*ONESTEP_FLAGS, *policy_flags(recipe)), 1
+        if match.group(1) == "2stage":
+            teacher = "fm10"
     elif match := re.fullmatch(r"onestep_flow_meanflow(_data)?", base):
         recipe = dict(MEANFLOW_OBJECTIVE)
         if match.group(1):
             recipe["meanflow_velocity"] = "data"
         run, flags, nfe = base, (*ONESTEP_FLAGS, *policy_flags(recipe)), 1
-    elif base == "onestep_flow_2stage":
-        run, flags, nfe, teacher = base, (*ONESTEP_FLAGS, *DISTILL_RCAF_FLAGS), 1, "fm10"
     elif match := re.fullmatch(r"fm(\d+)", base):
         run, flags, nfe = "fm", (*ONESTEP_FLAGS, *PLAIN_FM_FLAGS), int(match.group(1))
     elif base == "maniflow":
