@@ -562,17 +562,19 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                     tail=cfg.rcaf_tail,
                 )
                 x_s, v_target_c = rcaf.x_start, rcaf.v_target
+                # The diagnostics describe the part's own draws (the energy draws, if any, follow them).
+                part = slice(0, n_cons)
                 if rcaf.xi is not None:
-                    xi_abs = rcaf.xi.abs()
+                    xi_abs = rcaf.xi[part].abs()
                     info["rcaf_xi_max"] = xi_abs.max().item()
                     info["rcaf_xi_clamped_frac"] = (xi_abs >= cfg.residual_clamp).float().mean().item()
                 if cfg.rcaf_anchor != "data":
                     # How far the teacher's marginal velocity is from the sample's own OT velocity: the
                     # part of x1 the paper's anchor would have carried into the tail.
-                    gap = (rcaf.v_anchor - (x1_c - x0_c)).square().mean().sqrt()
+                    gap = (rcaf.v_anchor[part] - (x1_c - x0_c)[part]).square().mean().sqrt()
                     info["rcaf_anchor_gap_rms"] = gap.item()
                     info["rcaf_anchor_weight"] = anchor_weight
-                info["rcaf_target_rms"] = v_target_c.square().mean().sqrt().item()
+                info["rcaf_target_rms"] = v_target_c[part].square().mean().sqrt().item()
             else:
                 grid = torch.tensor(MANIFLOW_TIME_GRID, device=device)
                 t_s = grid[torch.randint(len(grid), (n_cons,), generator=gen, device=device)]

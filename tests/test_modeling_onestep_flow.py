@@ -752,6 +752,8 @@ def test_energy_term_compares_the_one_step_map_with_the_teachers_chunks_per_obse
     assert teacher0 == teacher2
     # The rest of the step is unchanged (the draws come last), and the term is added with its weight.
     assert info2["loss_rcaf"] == pytest.approx(info0["loss_rcaf"], rel=1e-6)
+    for diagnostic in ("rcaf_target_rms", "rcaf_anchor_gap_rms"):  # the part's own draws, not the energy draws
+        assert info2[diagnostic] == pytest.approx(info0[diagnostic], rel=1e-6)
     torch.testing.assert_close(loss2, loss0 + 2.0 * value)
     assert info2["loss_energy"] == pytest.approx(value.item())
     # The student's chunks are its one-step map x0 + v(x0, 0, 1) from the draws, grouped per observation,
