@@ -224,8 +224,11 @@ class OneStepFlowConfig(PreTrainedConfig):
             weights (the EMA's, if it acts with them) initialise the student at step 0. It must share the
             student's features, architecture and normalisation statistics (the same dataset); a flow-matching
             teacher needs a target that queries it at dt = 0 only, the distillation recipe (`rcaf_anchor=model`,
-            `rcaf_form=direct`, `rcaf_tail=instantaneous`). Read only by training: a saved student does not
-            need the teacher to act. None: one-stage training with the EMA teacher.
+            `rcaf_form=direct`, `rcaf_tail=instantaneous`), which the defaults are. Measured at 10,000 student
+            steps after a 10,000-step fm teacher, the defaults' absolute error beat the distillation recipe's
+            squared error (`docs/benchmarks.md`, "Two-stage distillation at 10,000 steps"). Read only by
+            training: a saved student does not need the teacher to act. None: one-stage training with the EMA
+            teacher.
         consistency_loss: Distance of the consistency part's regression onto an RCAF or ManiFlow target
             (`losses.rcaf_loss`): "l2", the squared error of the paper's Eq. 6, or "l1" (the default), the
             absolute error (not in the paper; ACT's loss), which where the student cannot resolve a target that
