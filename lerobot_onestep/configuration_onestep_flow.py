@@ -219,8 +219,9 @@ class OneStepFlowConfig(PreTrainedConfig):
             query of 1-NFE inference; the rest keeps dt ~ U[dt_min, 1], t_s ~ U[0, 1 - dt]. 0: the paper;
             default 0.25.
         teacher_path: Two-stage distillation (not in the paper): a finished onestep_flow checkpoint directory
-            (`.../checkpoints/<step>/pretrained_model`, typically plain flow matching, the fm10 of the
-            benchmark) that replaces the EMA teacher in the consistency part's target, frozen, and whose
+            (`.../checkpoints/<step>/pretrained_model`, a `checkpoints/<step>` folder, or the teacher run's
+            lerobot-train `--output_dir`, read at its `checkpoints/last`; typically plain flow matching, the
+            fm10 of the benchmark) that replaces the EMA teacher in the consistency part's target, frozen, and whose
             weights (the EMA's, if it acts with them) initialise the student at step 0. It must share the
             student's features, architecture and normalisation statistics (the same dataset); a flow-matching
             teacher needs a target that queries it at dt = 0 only, the distillation recipe (`rcaf_anchor=model`,

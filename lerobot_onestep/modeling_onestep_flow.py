@@ -111,6 +111,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         # out of the module tree (not in the state dict, not moved by .to()): a saved student acts without it.
         self._dataset_stats = kwargs.get("dataset_stats")
         object.__setattr__(self, "_frozen_teacher", None)
+        object.__setattr__(self, "_frozen_teacher_path", None)  # the checkpoint directory it was read from
         self.reset()
 
     @classmethod
@@ -262,13 +263,14 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         if self._frozen_teacher is None:
             from . import teacher as frozen
 
-            path = self.config.teacher_path
+            path = frozen.resolve_checkpoint(self.config.teacher_path)
             teacher_config = frozen.load_teacher_config(path, self.config)
             frozen.check_statistics(path, self._dataset_stats)
             model = OneStepFlowModel(self.config)
             model.load_state_dict(frozen.teacher_state(path, teacher_config), strict=True)
             model.requires_grad_(False).eval()
             object.__setattr__(self, "_frozen_teacher", model)
+            object.__setattr__(self, "_frozen_teacher_path", path)
         return self._frozen_teacher.to(device)
 
     @torch.no_grad()
@@ -279,7 +281,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         for module in (self.model, self.ema_model):
             for mine, theirs in zip(module.state_dict().values(), teacher.state_dict().values(), strict=True):
                 mine.copy_(theirs)
-        logger.info("onestep_flow: student initialised from the teacher %s.", self.config.teacher_path)
+        logger.info("onestep_flow: student initialised from the teacher %s.", self._frozen_teacher_path)
 
     # ========= input checking =========
 

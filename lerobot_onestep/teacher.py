@@ -43,6 +43,18 @@ def _features(config: OneStepFlowConfig) -> dict[str, tuple]:
     return {key: (ft.type.value if hasattr(ft.type, "value") else str(ft.type), tuple(ft.shape)) for key, ft in features.items()}
 
 
+def resolve_checkpoint(path: str | Path) -> Path:
+    """The checkpoint directory `path` names: a `pretrained_model` folder itself, a lerobot-train step folder
+    (`checkpoints/<step>`, its `pretrained_model`) or a lerobot-train `--output_dir` (its
+    `checkpoints/last/pretrained_model`, the run's last checkpoint). Anything else is returned unchanged, for
+    `load_teacher_config` to refuse with the layout it expects."""
+    path = Path(path).expanduser()
+    for candidate in (path, path / "pretrained_model", path / "checkpoints" / "last" / "pretrained_model"):
+        if (candidate / "config.json").is_file():
+            return candidate
+    return path
+
+
 def load_teacher_config(path: str | Path, student: OneStepFlowConfig) -> OneStepFlowConfig:
     """The teacher checkpoint's config, checked against the student's: an onestep_flow checkpoint with the
     same features and architecture, and a target the teacher can serve. Errors name the path and the fix."""
@@ -51,7 +63,8 @@ def load_teacher_config(path: str | Path, student: OneStepFlowConfig) -> OneStep
     if not config_file.is_file() or not (path / "model.safetensors").is_file():
         raise FileNotFoundError(
             f"OneStepFlowConfig.teacher_path={str(path)!r}: expected a checkpoint directory with config.json "
-            "and model.safetensors (a lerobot-train run's checkpoints/<step>/pretrained_model)."
+            "and model.safetensors (a lerobot-train run's checkpoints/<step>/pretrained_model), a "
+            "checkpoints/<step> folder or a lerobot-train --output_dir with checkpoints/last."
         )
     config = read_json(config_file)  # a broken file is named, with the earlier checkpoint to use
     kind = config.get("type") if isinstance(config, dict) else None

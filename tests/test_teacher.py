@@ -125,3 +125,27 @@ def test_a_teacher_trained_on_other_statistics_is_refused(state_features, tmp_pa
     other = {**stats, "action": {"min": -2 * torch.ones(2), "max": torch.ones(2)}}
     with pytest.raises(ValueError, match="other normalisation statistics \\(action min"):
         OneStepFlowPolicy(config, dataset_stats=other).train().forward(make_batch(with_image=False))
+
+
+def test_teacher_path_may_name_a_step_folder_or_the_teacher_runs_output_dir(state_features, tmp_path):
+    """What a lerobot-train user has at hand: the run's --output_dir (its checkpoints/last), a step folder, or
+    the pretrained_model folder itself; each resolves to the same checkpoint and initialises the student."""
+    from lerobot_onestep.teacher import resolve_checkpoint
+
+    run = tmp_path / "fm_run"
+    checkpoint = run / "checkpoints" / "000010" / "pretrained_model"
+    teacher = save_teacher(checkpoint, state_features)
+    (run / "checkpoints" / "last").symlink_to("000010")  # as lerobot-train links it
+    last = run / "checkpoints" / "last" / "pretrained_model"
+    assert resolve_checkpoint(checkpoint) == checkpoint
+    assert resolve_checkpoint(checkpoint.parent) == checkpoint
+    assert resolve_checkpoint(run) == last
+    assert resolve_checkpoint(tmp_path / "nowhere") == tmp_path / "nowhere"  # refused by the loader, named
+    policy = student(state_features, run)
+    policy.forward(make_batch(with_image=False))
+    assert policy._frozen_teacher_path == last
+    for name, value in teacher.ema_model.state_dict().items():
+        assert torch.equal(policy.model.state_dict()[name], value), name
+    with pytest.raises(FileNotFoundError, match="teacher_path=.*empty_run.*--output_dir with checkpoints/last"):
+        (tmp_path / "empty_run").mkdir()
+        student(state_features, tmp_path / "empty_run").forward(make_batch(with_image=False))

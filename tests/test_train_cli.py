@@ -137,3 +137,45 @@ def test_train_policy_pauses_at_a_checkpoint_and_resumes_to_the_end(tmp_path):
     assert len(run.with_name("run.log").read_text().splitlines()) == size
     with pytest.raises(ValueError, match="stop_at"):
         train_policy(data, run, flags, stop_at=3, resume=True, **args)
+
+
+def test_two_stage_distillation_through_lerobot_train(tmp_path):
+    """The two commands of the README's two-stage recipe: plain flow matching, then the default objective with
+    --policy.teacher_path naming that run's --output_dir. The student starts from the teacher's weights (at a
+    learning rate too small to move them they are still the teacher's after its steps) and its checkpoint acts
+    without the teacher."""
+    from conftest import write_dataset
+
+    data = write_dataset(tmp_path / "state_ds", with_image=False)
+    common = [
+        lerobot_cli("lerobot-train"), "--policy.type=onestep_flow", "--dataset.repo_id=local/onestep_test",
+        f"--dataset.root={data}", "--batch_size=8", "--num_workers=0", "--policy.device=cpu", "--log_freq=1",
+        "--policy.n_layers=2", "--policy.n_heads=2", "--policy.dim_model=32", "--policy.freq_warmup_steps=4",
+        "--wandb.enable=false",
+    ]
+    fm, distilled = tmp_path / "fm", tmp_path / "onestep"
+    run_cli([*common, f"--output_dir={fm}", "--steps=4", "--save_freq=4", "--policy.use_rcaf=false",
+             "--policy.use_dtfc=false", "--policy.use_cfm=false", "--policy.num_inference_steps=10"], cwd=tmp_path)
+    proc = run_cli([*common, f"--output_dir={distilled}", "--steps=2", "--save_freq=2", f"--policy.teacher_path={fm}",
+                    "--policy.optimizer_lr=1e-12"], cwd=tmp_path)
+    log = proc.stdout + proc.stderr
+    teacher_dir = fm / "checkpoints" / "last" / "pretrained_model"
+    assert f"student initialised from the teacher {teacher_dir}" in log
+    assert "loss_rcaf:" in log
+
+    student_dir = distilled / "checkpoints" / "last" / "pretrained_model"
+    config = json.loads((student_dir / "config.json").read_text())
+    assert config["teacher_path"] == str(fm) and config["num_inference_steps"] == 1
+    teacher, saved = load_file(teacher_dir / "model.safetensors"), load_file(student_dir / "model.safetensors")
+    assert not any("teacher" in key for key in saved)
+    weights = [k for k in teacher if k.startswith("ema_model.") and teacher[k].is_floating_point()]
+    assert weights
+    for key in weights:
+        for mine in (key.replace("ema_model.", "model.", 1), key):
+            assert torch.allclose(saved[mine], teacher[key], atol=1e-6), mine
+
+    policy = get_policy_class("onestep_flow").from_pretrained(student_dir)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(student_dir))
+    policy.reset()
+    action = post(policy.select_action(pre({"observation.state": torch.zeros(4), "task": "reach"})))
+    assert action.shape == (1, ACTION_DIM) and torch.isfinite(action).all()
