@@ -26,6 +26,7 @@ from lerobot_onestep.sim.pointmass_env import (
     jerk,
     mode_commitment,
     route_label,
+    route_share_chance,
     route_share_distance,
 )
 
@@ -228,6 +229,36 @@ def test_route_share_distance_separates_sampling_the_demos_routes_from_choosing_
         route_share_distance({"left": 1}, {"blend": 3})
     with pytest.raises(ValueError, match=">= 0"):
         route_share_distance({"left": -1}, demos)
+
+
+def test_route_share_chance_is_the_exact_distance_distribution_of_sampling_the_demos_mix():
+    # Two even routes, two rollouts: 1/4 both left (d = 1/2), 1/2 one each (d = 0), 1/4 both right.
+    even = {"left": 1, "right": 1}
+    assert route_share_chance(even, 2) == pytest.approx((0.25, 0.5))
+    assert route_share_chance(even, 2, quantile=0.5) == pytest.approx((0.25, 0.0))
+    assert route_share_chance(even, 1) == pytest.approx((0.5, 0.5))  # one rollout is always on one route
+    # A route the demonstrations never took is never sampled: one route left, d is always 0.
+    assert route_share_chance({"left": 4}, 7) == pytest.approx((0.0, 0.0))
+    # The wall task's mix against a Monte Carlo estimate of the same multinomial (50 and 41 rollouts).
+    wall, routes = {"left": 16, "over": 26, "right": 18}, ("left", "over", "right")
+    p = np.array([16, 26, 18]) / 60
+    rng = np.random.default_rng(0)
+    for n in (50, 41):
+        draws = 0.5 * np.abs(rng.multinomial(n, p, size=100_000) / n - p).sum(axis=1)
+        mean, high = route_share_chance(wall, n, routes)
+        assert mean == pytest.approx(draws.mean(), abs=0.002)
+        assert high == pytest.approx(np.quantile(draws, 0.95), abs=0.01)
+        assert 0.07 < mean < 0.1 and 0.14 < high < 0.18  # what a perfect sampler scores on 50 episodes
+    # More rollouts, less chance distance.
+    assert route_share_chance(wall, 150, routes)[1] < route_share_chance(wall, 50, routes)[1]
+    for bad, match in (({"n": 0}, "n >= 1"), ({"n": 2.5}, "n >= 1"), ({"n": True}, "n >= 1"),
+                       ({"n": 5, "quantile": 0.0}, "quantile"), ({"n": 5, "quantile": 1.5}, "quantile")):
+        with pytest.raises(ValueError, match=match):
+            route_share_chance(even, bad.pop("n"), **bad)
+    with pytest.raises(ValueError, match="reference counts"):
+        route_share_chance({"blend": 3}, 5)
+    with pytest.raises(ValueError, match="limit"):
+        route_share_chance(dict.fromkeys("abcdef", 1), 200, tuple("abcdef"))
 
 
 def test_jerk_of_a_cubic_and_a_straight_line():

@@ -99,6 +99,7 @@ def test_learning_curves_keep_one_colour_per_method_across_tasks(tmp_path, saved
 
 
 def test_route_table_and_column_show_the_distance_to_the_demonstrations_routes(tmp_path, capsys):
+    from lerobot_onestep.sim.pointmass_env import route_share_chance
     from lerobot_onestep.sim.report import main, markdown_table, route_share_table
 
     def routed(method, counts, distance):
@@ -110,11 +111,18 @@ def test_route_table_and_column_show_the_distance_to_the_demonstrations_routes(t
     rows.append({**rows[1], "method": "old"})
     del rows[2]["route_share_distance"]  # written before the demos' routes were recorded
     table = route_share_table(rows, "pointmass-bimodal").splitlines()
-    assert table[0] == "| method | step | left / right / blend | mode commitment | route-share distance |"
-    assert table[2] == "| demonstrations | - | 43 / 57 / 0 | 1.00 | 0.00 |"
-    assert table[3] == "| act | 1000 | 0 / 100 / 0 | 1.00 | 0.43 |"
-    assert table[4] == "| fm10 | 1000 | 44 / 54 / 2 | 0.98 | 0.02 |"
-    assert table[5].endswith("| 0.98 | - |")
+    assert table[0] == (
+        "| method | step | left / right / blend | mode commitment | route-share distance | chance (mean / 95%) |"
+    )
+    assert table[2] == "| demonstrations | - | 43 / 57 / 0 | 1.00 | 0.00 | - |"
+    # The last column: what sampling the demos' 43 / 57 exactly scores by chance with the row's committed count.
+    act_chance, fm_chance = (route_share_chance({"left": 43, "right": 57}, n) for n in (100, 98))
+    assert act_chance == pytest.approx((0.039, 0.10), abs=0.001) and fm_chance[1] >= act_chance[1]
+    assert table[3] == f"| act | 1000 | 0 / 100 / 0 | 1.00 | 0.43 | {act_chance[0]:.2f} / {act_chance[1]:.2f} |"
+    assert table[4] == f"| fm10 | 1000 | 44 / 54 / 2 | 0.98 | 0.02 | {fm_chance[0]:.2f} / {fm_chance[1]:.2f} |"
+    assert table[5].endswith("| 0.98 | - | 0.04 / 0.10 |")
+    nothing = {**rows[0], "route_counts": {"blend": 100}, "mode_commitment": 0.0, "route_share_distance": None}
+    assert route_share_table([nothing], "pointmass-bimodal").splitlines()[3].endswith("| 0.00 | - | - |")
     assert route_share_table(rows, "push-v3") == ""
     header, _, first, *_ = markdown_table(rows).splitlines()
     assert header.rstrip(" |").endswith("route-share distance") and first.rstrip(" |").endswith("0.43")

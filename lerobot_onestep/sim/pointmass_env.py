@@ -13,6 +13,7 @@ reached within 0.1, obstacle a disc of radius 0.35 at the origin, arena [-1.5, 1
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -52,6 +53,7 @@ __all__ = [
     "PointMassExpert",
     "jerk",
     "mode_commitment",
+    "route_share_chance",
     "route_share_distance",
     "route_label",
 ]
@@ -357,6 +359,69 @@ def route_share_distance(counts, reference, routes=ROUTES) -> float | None:
     if n == 0:
         return None
     return 0.5 * sum(abs(committed[r] / n - expected[r] / m) for r in routes)
+
+
+# `route_share_chance` enumerates every split of the rollouts among the routes; it refuses more splits than this.
+ROUTE_SHARE_CHANCE_MAX_SPLITS = 2_000_000
+
+
+def route_share_chance(reference, n: int, routes=ROUTES, quantile: float = 0.95) -> tuple[float, float]:
+    """The route-share distance that chance alone gives a policy which samples the demonstrations' mix exactly.
+
+    With `n` committed rollouts, each on route r with probability p_r = m_r / sum_r' m_r' (the shares in
+    `reference`), the counts (n_r) are multinomial(n, p) and `route_share_distance` of them is
+
+        d = 1/2 * sum_r | n_r / n - p_r |,
+
+    which is above 0 from sampling alone. The distribution of d is computed exactly, summing the
+    multinomial probability n! / prod_r n_r! * prod_r p_r^n_r over every split of the n rollouts. A
+    policy's distance well inside this range is no evidence that its mix differs from the demonstrations';
+    one above the `quantile` is (at level 1 - `quantile`).
+
+    Args:
+        reference: Route -> number of demonstrations (labels outside `routes` are ignored).
+        n: Number of committed rollouts (> 0), e.g. the episodes less the blends.
+        routes: The task's routes.
+        quantile: Which quantile of d to return, in (0, 1].
+
+    Returns:
+        (mean of d, its `quantile`-quantile): the smallest d whose cumulative probability reaches `quantile`.
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"route_share_chance needs a number of committed rollouts n >= 1; got {n!r}.")
+    if not 0 < quantile <= 1:
+        raise ValueError(f"route_share_chance needs a quantile in (0, 1]; got {quantile!r}.")
+    counts = np.array([int(reference.get(r, 0)) for r in routes], dtype=np.float64)
+    if (counts < 0).any() or counts.sum() == 0:
+        raise ValueError(f"route_share_chance needs reference counts >= 0 on the routes {routes}; got {dict(reference)}.")
+    p = counts / counts.sum()
+    n = int(n)
+    k = len(routes)
+    splits = math.comb(n + k - 1, k - 1)
+    if splits > ROUTE_SHARE_CHANCE_MAX_SPLITS:
+        raise ValueError(
+            f"route_share_chance would enumerate {splits} splits of {n} rollouts among {k} routes, over its limit "
+            f"of {ROUTE_SHARE_CHANCE_MAX_SPLITS}."
+        )
+    # Every split (n_1, ..., n_k) with sum n: the first k - 1 counts nested, the last one what is left.
+    split = np.zeros((1, 0), dtype=np.int64)
+    for _ in range(k - 1):
+        left = n - split.sum(axis=1)
+        split = np.concatenate(
+            [np.column_stack([np.repeat(split[i : i + 1], left[i] + 1, axis=0), np.arange(left[i] + 1)])
+             for i in range(len(split))]
+        )
+    split = np.column_stack([split, n - split.sum(axis=1)])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_p = np.where(split > 0, split * np.log(p), 0.0)  # 0 * log 0 = 0; a count on a p = 0 route is -inf
+    lgamma = np.vectorize(math.lgamma)
+    log_pmf = math.lgamma(n + 1) - lgamma(split + 1.0).sum(axis=1) + log_p.sum(axis=1)
+    weight = np.exp(log_pmf)
+    distance = 0.5 * np.abs(split / n - p).sum(axis=1)
+    order = np.argsort(distance, kind="stable")
+    cumulative = np.cumsum(weight[order])
+    at = min(int(np.searchsorted(cumulative, quantile * cumulative[-1] * (1 - 1e-12))), len(order) - 1)
+    return float(weight @ distance / weight.sum()), float(distance[order[at]])
 
 
 def jerk(xy: np.ndarray, dt: float = DT) -> float:

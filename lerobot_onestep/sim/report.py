@@ -8,6 +8,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from .pointmass_env import route_share_chance
+
 TABLE_COLUMNS = ("task", "method", "NFE", "success", "95% CI", "mean length", "chunk latency (ms)")
 # Added when any row was scored for mode commitment (the multimodal tasks).
 MULTIMODAL_COLUMNS = ("mode commitment", "routes", "mean jerk", "route-share distance")
@@ -310,7 +312,10 @@ def route_share_table(rows: Sequence[dict[str, Any]], task: str) -> str:
     """A markdown table of the routes `task`'s rollouts took, per method and training step: the count of
     each route and of blends, mode commitment and the route-share distance to the demonstrations
     (`pointmass_env.route_share_distance`), headed by the demonstrations' own counts; methods in order of
-    appearance, each with its steps together. Empty when no row of `task` was scored for routes."""
+    appearance, each with its steps together. Where the demonstrations' counts are known, a last column gives
+    the distance chance alone would give a policy that samples their mix exactly, with as many committed
+    rollouts as the row (`pointmass_env.route_share_chance`: its mean / its 95th percentile). Empty when no
+    row of `task` was scored for routes."""
     scored = [r for r in rows if r["task"] == task and "route_counts" in r]
     if not scored:
         return ""
@@ -321,20 +326,30 @@ def route_share_table(rows: Sequence[dict[str, Any]], task: str) -> str:
     labels = list(dict.fromkeys([*(demos or {}), *(k for r in scored for k in r["route_counts"] if k != "blend")]))
     labels.append("blend")
     seed_head, seed_rule = ("seed | ", "--- | ") if with_seed else ("", "")
+    chance_head, chance_rule = (" chance (mean / 95%) |", " --- |") if demos else ("", "")
     lines = [
-        "| method | step | " + seed_head + " / ".join(labels) + " | mode commitment | route-share distance |",
-        "| --- | --- | " + seed_rule + "--- | --- | --- |",
+        "| method | step | " + seed_head + " / ".join(labels) + " | mode commitment | route-share distance |" + chance_head,
+        "| --- | --- | " + seed_rule + "--- | --- | --- |" + chance_rule,
     ]
     if demos:
         lines.append(
             "| demonstrations | - | " + ("- | " if with_seed else "") + " / ".join(str(demos.get(k, 0)) for k in labels)
-            + " | 1.00 | 0.00 |"
+            + " | 1.00 | 0.00 | - |"
         )
+    routes = tuple(demos or ())
     for r in scored:
         counts = " / ".join(str(r["route_counts"].get(k, 0)) for k in labels)
         seed = f"{r.get('seed', '-')} | " if with_seed else ""
+        chance = ""
+        if demos:
+            committed = sum(int(r["route_counts"].get(k, 0)) for k in routes)
+            chance = " - |"
+            if committed:
+                mean, high = route_share_chance(demos, committed, routes)
+                chance = f" {mean:.2f} / {high:.2f} |"
         lines.append(
             f"| {r['method']} | {r.get('step', '-')} | {seed}{counts} | {r['mode_commitment']:.2f} | {_distance(r)} |"
+            + chance
         )
     return "\n".join(lines)
 
