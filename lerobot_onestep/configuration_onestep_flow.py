@@ -230,6 +230,16 @@ class OneStepFlowConfig(PreTrainedConfig):
             squared error (`docs/benchmarks.md`, "Two-stage distillation at 10,000 steps"). Read only by
             training: a saved student does not need the teacher to act. None: one-stage training with the EMA
             teacher.
+        teacher_freeze_step: Two-stage distillation in one run (not in the paper): an optimizer step K > 0
+            before which the whole batch trains the flow part (flow matching, with CFM and DTFC as set), and at
+            which the student is set to the EMA's weights and the EMA stops updating: from K on the frozen EMA
+            is the consistency part's teacher, as `teacher_path`'s checkpoint is for a second run, and
+            `consistency_warmup_steps` counts from K. A policy past K acts with the student's weights whatever
+            `use_ema_for_inference` says (the frozen EMA is the flow-matching teacher, whose one-step chunk is
+            1-NFE flow matching's); before K it follows `use_ema_for_inference`. Costs no extra memory and no
+            second command; steps before K cost what flow matching costs. Needs use_rcaf=True; not with
+            `teacher_path`. 0 (the default): off, one-stage training. The benchmark's `onestep_flow_freezeNN`
+            sets K to NN% of its run (`docs/benchmarks.md`, "Two-stage distillation in one run").
         consistency_loss: Distance of the consistency part's regression onto an RCAF or ManiFlow target
             (`losses.rcaf_loss`): "l2", the squared error of the paper's Eq. 6, or "l1" (the default), the
             absolute error (not in the paper; ACT's loss), which where the student cannot resolve a target that
@@ -360,6 +370,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     consistency_warmup_steps: int = DEFAULT_OBJECTIVE["consistency_warmup_steps"]
     rcaf_query_fraction: float = DEFAULT_OBJECTIVE["rcaf_query_fraction"]
     teacher_path: str | None = None
+    teacher_freeze_step: int = 0
     consistency_loss: str = DEFAULT_OBJECTIVE["consistency_loss"]
     energy_weight: float = 0.0
     energy_draws: int = 2
@@ -552,6 +563,14 @@ class OneStepFlowConfig(PreTrainedConfig):
             "teacher_path",
             self.teacher_path is None or (isinstance(self.teacher_path, str) and self.teacher_path and self.use_rcaf),
             "None, or a checkpoint directory with use_rcaf=True (the teacher serves the consistency part)",
+        )
+        check(
+            "teacher_freeze_step",
+            is_int(self.teacher_freeze_step)
+            and self.teacher_freeze_step >= 0
+            and (self.teacher_freeze_step == 0 or (self.use_rcaf and self.teacher_path is None)),
+            "an integer >= 0, and 0 unless use_rcaf=True and teacher_path is None (the frozen EMA serves the "
+            "consistency part, in place of a teacher checkpoint)",
         )
         check("freq_weight", is_real(self.freq_weight) and self.freq_weight >= 0, "a number >= 0")
         check("freq_warmup_steps", is_int(self.freq_warmup_steps) and self.freq_warmup_steps >= 0, "an integer >= 0")

@@ -132,6 +132,17 @@ def _method_section(config: OneStepFlowConfig) -> str:
             objective += " as the paper writes it."
         else:
             objective += "."
+    if config.use_rcaf and config.teacher_path is not None:
+        objective += (
+            " Its consistency target came from a finished checkpoint, frozen (two-stage distillation, "
+            "`teacher_path`, not in the paper), instead of the EMA."
+        )
+    elif config.use_rcaf and config.teacher_freeze_step:
+        objective += (
+            f" It was distilled in one run (`teacher_freeze_step={config.teacher_freeze_step}`, not in the paper): "
+            "flow matching until that step, then the EMA, frozen there, was the consistency part's teacher; "
+            "it acts with the student's weights."
+        )
     if config.num_inference_steps == 1:
         span = 1 if config.uses_consistency else 0  # a model never trained on spans is queried at dt = 0
         inference = f"It acts with **one network call per action chunk**: `x1 = x0 + v(x0, t=0, dt={span}, c)`."
@@ -215,6 +226,7 @@ def _configuration_section(config: OneStepFlowConfig) -> str:
         ("consistency_target", ""), ("flow_batch_ratio", "r_flow"), ("dt_min", ""), ("anchor_ratio", "rho"),
         ("recursive_steps", "N"), ("rcaf_anchor", ""), ("rcaf_form", ""), ("rcaf_tail", ""),
         ("rcaf_query_fraction", ""), ("consistency_loss", ""), ("consistency_warmup_steps", ""),
+        ("teacher_freeze_step", ""),
         ("residual_clamp", "gamma"), ("freq_weight", "lambda_freq"),
         ("freq_warmup_steps", "E_warmup"), ("focal_alpha", "alpha"), ("mask_sigma", "sigma"),
         ("cfm_margin", "m"), ("cfm_weight", "lambda_CFM"), ("ema_decay", "beta"),

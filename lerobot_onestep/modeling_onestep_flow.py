@@ -215,6 +215,9 @@ class OneStepFlowPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def update(self) -> None:
         """After each optimizer step: theta_EMA <- beta theta_EMA + (1 - beta) theta (Algorithm 4, line 12)."""
+        if self.teacher_frozen():
+            self.optimizer_step += 1  # `teacher_freeze_step`: from K on the EMA is the frozen teacher
+            return
         decay = self.current_ema_decay()
         ema_params = list(self.ema_model.parameters())
         params = [p.detach() for p in self.model.parameters()]
@@ -242,10 +245,12 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         return min(1.0, int(self.optimizer_step.item()) / self.config.rcaf_anchor_warmup_steps)
 
     def consistency_target_weight(self) -> float:
-        """The teacher target's share of the consistency target: min(1, step / consistency_warmup_steps)."""
+        """The teacher target's share of the consistency target: min(1, (step - K) / consistency_warmup_steps),
+        with K the `teacher_freeze_step` (0 when off), where the consistency part starts."""
         if self.config.consistency_warmup_steps == 0:
             return 1.0
-        return min(1.0, int(self.optimizer_step.item()) / self.config.consistency_warmup_steps)
+        steps = int(self.optimizer_step.item()) - self.config.teacher_freeze_step
+        return min(1.0, max(0, steps) / self.config.consistency_warmup_steps)
 
     def curriculum_alpha(self) -> float:
         """DTFC curriculum alpha_curr = min(1, step / freq_warmup_steps) in optimizer steps."""
@@ -254,6 +259,16 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         return min(1.0, int(self.optimizer_step.item()) / self.config.freq_warmup_steps)
 
     # ========= two-stage distillation =========
+
+    def teacher_frozen(self) -> bool:
+        """Whether a `teacher_freeze_step` run has reached its step K: the EMA is then the frozen teacher."""
+        freeze = self.config.teacher_freeze_step
+        return freeze > 0 and int(self.optimizer_step.item()) >= freeze
+
+    def acts_with_ema(self) -> bool:
+        """Whether the policy acts with the EMA's weights: `use_ema_for_inference`, except past a
+        `teacher_freeze_step` K, where the EMA is the frozen flow-matching teacher and the student acts."""
+        return self.config.use_ema_for_inference and not self.teacher_frozen()
 
     def consistency_teacher(self, device: torch.device) -> OneStepFlowModel:
         """The network that builds the consistency target: the EMA teacher, or with `teacher_path` the frozen
@@ -282,6 +297,20 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             for mine, theirs in zip(module.state_dict().values(), teacher.state_dict().values(), strict=True):
                 mine.copy_(theirs)
         logger.info("onestep_flow: student initialised from the teacher %s.", self._frozen_teacher_path)
+
+    @torch.no_grad()
+    def initialise_from_frozen_ema(self) -> None:
+        """Copy the EMA's weights into the student (in place, so the optimizer keeps its parameters): done by
+        the training forward of step K = `teacher_freeze_step`, the first one with the EMA frozen (the same
+        copy again, should that step run more than one forward)."""
+        for mine, theirs in zip(self.model.state_dict().values(), self.ema_model.state_dict().values(), strict=True):
+            mine.copy_(theirs)
+        if not getattr(self, "_logged_freeze", False):
+            logger.info(
+                "onestep_flow: step %d (teacher_freeze_step): the EMA is now the frozen teacher and the student "
+                "starts from its weights.", self.config.teacher_freeze_step,
+            )
+            object.__setattr__(self, "_logged_freeze", True)
 
     # ========= input checking =========
 
@@ -344,7 +373,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
     # ========= inference =========
 
     def _acting_model(self) -> OneStepFlowModel:
-        return self.ema_model if self.config.use_ema_for_inference else self.model
+        return self.ema_model if self.acts_with_ema() else self.model
 
     def sample_chunk(self, window: dict[str, Tensor], noise: Tensor | None = None, num_steps: int | None = None) -> Tensor:
         """Generate a full action chunk (B, horizon, action_dim) by Euler integration from noise.
@@ -464,7 +493,10 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         # into a flow part (>= 2 samples for CFM's in-batch negatives) and a consistency part trains the
         # flow part only, with plain flow matching below 2 samples, instead of ending the run.
         undersized = b < cfg.min_batch_size()
-        use_consistency = cfg.uses_consistency and not undersized
+        # `teacher_freeze_step` K: flow matching over the whole batch before K, the consistency part from K.
+        freeze = cfg.teacher_freeze_step
+        before_freeze = freeze > 0 and int(self.optimizer_step.item()) < freeze
+        use_consistency = cfg.uses_consistency and not undersized and not before_freeze
         use_cfm = cfg.use_cfm and b >= 2
         if undersized:
             logger.warning(
@@ -481,6 +513,9 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         # 0. Two-stage distillation starts from the finished teacher's weights.
         if cfg.teacher_path is not None and int(self.optimizer_step.item()) == 0 and self.training:
             self.initialise_from_teacher(device)
+        # In one run (`teacher_freeze_step`), the student starts its distillation from the frozen EMA's weights.
+        if freeze > 0 and int(self.optimizer_step.item()) == freeze and self.training:
+            self.initialise_from_frozen_ema()
 
         # 1. Encode observations once; every student call below reuses these tokens.
         cond = self.model.encode(window)

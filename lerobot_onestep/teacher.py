@@ -98,8 +98,9 @@ def load_teacher_config(path: str | Path, student: OneStepFlowConfig) -> OneStep
 
 
 def teacher_state(path: str | Path, teacher: OneStepFlowConfig) -> dict[str, Tensor]:
-    """The weights the teacher acts with (its EMA's when it acts with the EMA), keyed as in
-    `OneStepFlowModel`'s state dict."""
+    """The weights the teacher acts with (its EMA's when it acts with the EMA, unless the checkpoint is past
+    its `teacher_freeze_step`, whose frozen EMA is not what it acts with), keyed as in `OneStepFlowModel`'s
+    state dict."""
     from safetensors.torch import load_file
 
     model_file = Path(path) / "model.safetensors"
@@ -107,7 +108,9 @@ def teacher_state(path: str | Path, teacher: OneStepFlowConfig) -> dict[str, Ten
         state = load_file(str(model_file), device="cpu")
     except Exception as err:  # truncated or corrupt
         raise ValueError(f"OneStepFlowConfig.teacher_path: could not read {model_file}: {err}") from None
-    prefix = "ema_model." if teacher.use_ema_for_inference else "model."
+    step = state.get("optimizer_step")
+    frozen = teacher.teacher_freeze_step > 0 and step is not None and int(step) >= teacher.teacher_freeze_step
+    prefix = "ema_model." if teacher.use_ema_for_inference and not frozen else "model."
     weights = {k.removeprefix(prefix): v for k, v in state.items() if k.startswith(prefix)}
     if not weights:
         raise ValueError(f"OneStepFlowConfig.teacher_path: {model_file} holds no '{prefix}*' weights.")

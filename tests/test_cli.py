@@ -701,3 +701,23 @@ def test_colon_suffix_evaluates_the_same_run_with_the_students_or_the_emas_weigh
                          ("onestep_flow:teacher", "names how the run acts"), ("onestep_flow:", "names how the run acts")]:
         with pytest.raises(ValueError, match=message):
             resolve_method(bad)
+
+
+def test_freeze_method_sets_the_teacher_freeze_step_as_a_share_of_the_run():
+    import draccus
+
+    from lerobot_onestep import OneStepFlowConfig
+    from lerobot_onestep.sim.methods import short_run_flags
+
+    method = resolve_method("onestep_flow_freeze50:student", "bench")
+    assert (method.run, method.freeze_fraction, method.teacher) == ("onestep_flow_freeze50", 0.5, None)
+    flags = (*method.train_flags, *short_run_flags(method, 10_000))
+    assert "--policy.teacher_freeze_step=5000" in flags
+    assert "--policy.teacher_freeze_step=1" in short_run_flags(resolve_method("onestep_flow_freeze10"), 3)
+    assert not any("teacher_freeze_step" in f for f in short_run_flags(resolve_method("onestep_flow"), 10_000))
+    policy_args = [f.removeprefix("--policy.") for f in flags if f.startswith("--policy.") and "type=" not in f]
+    config = draccus.parse(OneStepFlowConfig, args=[f"--{a}" for a in policy_args])
+    assert config.teacher_freeze_step == 5000 and config.use_rcaf
+    for bad in ("onestep_flow_freeze0", "onestep_flow_freeze100"):
+        with pytest.raises(ValueError, match="freeze point"):
+            resolve_method(bad)

@@ -136,6 +136,9 @@ def test_delta_indices():
         ("point_cloud_center", (0.0, 0.5)),
         ("point_cloud_center", (0.0, float("inf"), 0.0)),
         ("point_cloud_scale", 0.0),
+        ("teacher_freeze_step", -1),
+        ("teacher_freeze_step", 2.5),
+        ("teacher_freeze_step", True),
     ],
 )
 def test_invalid_values_name_field_and_value(field, value):
@@ -273,3 +276,12 @@ def test_paper_preset_has_the_papers_rcaf_target_and_the_default_its_cfm_negativ
         "data", "residual", 0.0, "rolled_target"
     )
     assert OneStepFlowConfig().cfm_negatives == "rolled_target"
+
+
+def test_teacher_freeze_step_needs_the_consistency_part_and_no_teacher_checkpoint():
+    assert OneStepFlowConfig().teacher_freeze_step == 0  # off: the default trains one stage
+    assert OneStepFlowConfig(teacher_freeze_step=5000).teacher_freeze_step == 5000
+    with pytest.raises(OneStepFlowConfigError, match="teacher_freeze_step.*use_rcaf=True"):
+        OneStepFlowConfig(teacher_freeze_step=10, use_rcaf=False)
+    with pytest.raises(OneStepFlowConfigError, match="teacher_freeze_step.*teacher_path is None"):
+        OneStepFlowConfig(teacher_freeze_step=10, teacher_path="outputs/train/fm")

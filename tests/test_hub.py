@@ -261,6 +261,12 @@ def test_card_describes_the_consistency_target_and_loss_the_checkpoint_was_train
     assert "as the paper writes it" in paper and "warmed up" not in paper and "default form" not in paper
     # The configuration table names the recipe's fields with their values.
     assert "| `consistency_loss` | l1 |" in hub.make_model_card(small_config(consistency_loss="l1"), "user/data").text
+    # Where the consistency target's teacher came from: the EMA, a frozen checkpoint, or the EMA frozen mid-run.
+    assert "frozen" not in default
+    assert "two-stage distillation, `teacher_path`" in _method_part(small_config(teacher_path="outputs/train/fm"))
+    one_run = _method_part(small_config(teacher_freeze_step=5000))
+    assert "`teacher_freeze_step=5000`" in one_run and "student's weights" in one_run
+    assert "| `teacher_freeze_step` | 5000 |" in hub.make_model_card(small_config(teacher_freeze_step=5000), "user/data").text
 
 
 def test_card_is_built_offline_without_validation(monkeypatch):

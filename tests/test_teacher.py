@@ -149,3 +149,65 @@ def test_teacher_path_may_name_a_step_folder_or_the_teacher_runs_output_dir(stat
     with pytest.raises(FileNotFoundError, match="teacher_path=.*empty_run.*--output_dir with checkpoints/last"):
         (tmp_path / "empty_run").mkdir()
         student(state_features, tmp_path / "empty_run").forward(make_batch(with_image=False))
+
+
+def test_teacher_freeze_step_trains_flow_matching_then_distils_from_the_frozen_ema(state_features, tmp_path):
+    """One-run two-stage distillation: flow matching before step K, then the frozen EMA is the teacher and
+    the student, started from its weights, acts."""
+    from lerobot_onestep.teacher import teacher_state
+
+    torch.manual_seed(0)
+    config = OneStepFlowConfig(
+        **state_features, **{**TINY_MODEL, "teacher_freeze_step": 3, "consistency_warmup_steps": 4,
+                             "ema_decay": 0.5, "ema_warmup": False},
+    )
+    policy = OneStepFlowPolicy(config).train()
+    batch = make_batch(with_image=False)
+    optimizer = torch.optim.SGD(policy.model.parameters(), lr=0.05)
+
+    def step():
+        loss, info = policy.forward(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        policy.update()
+        return info
+
+    for k in range(3):  # before K: flow matching over the whole batch, the EMA follows the student
+        assert policy.acts_with_ema() and policy._acting_model() is policy.ema_model
+        ema_before = policy.ema_model.ditx.head.weight.clone()
+        info = step()
+        assert "loss_rcaf" not in info and "consistency_target_weight" not in info, k
+        assert not torch.equal(policy.ema_model.ditx.head.weight, ema_before), k
+    assert not torch.equal(policy.model.ditx.head.weight, policy.ema_model.ditx.head.weight)
+    frozen = {k: v.clone() for k, v in policy.ema_model.state_dict().items()}
+    # At K the student starts from the EMA, which no longer moves; the consistency part trains, warmed up from K.
+    assert not policy.acts_with_ema() and policy._acting_model() is policy.model
+    loss, info = policy.forward(batch)
+    for name, value in frozen.items():
+        assert torch.equal(policy.model.state_dict()[name], value), name
+    assert "loss_rcaf" in info and info["consistency_target_weight"] == 0.0
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    policy.update()
+    info = step()
+    assert info["consistency_target_weight"] == pytest.approx(0.25)  # (5 - 3) / 4 at the step after
+    assert int(policy.optimizer_step) == 5
+    for name, value in frozen.items():
+        assert torch.equal(policy.ema_model.state_dict()[name], value), name
+    assert not torch.equal(policy.model.ditx.head.weight, frozen["ditx.head.weight"])
+    # Saved and reloaded past K it still acts with the student; as a teacher checkpoint it serves the student's weights.
+    policy.save_pretrained(tmp_path / "run")
+    loaded = OneStepFlowPolicy.from_pretrained(tmp_path / "run").eval()
+    assert not loaded.acts_with_ema() and loaded._acting_model() is loaded.model
+    weights = teacher_state(tmp_path / "run", loaded.config)
+    assert torch.equal(weights["ditx.head.weight"], policy.model.ditx.head.weight)
+    noise = torch.randn(1, config.horizon, config.action_feature.shape[0])
+    window = loaded._observation_window({"observation.state": batch["observation.state"][:1, -1]})
+    with torch.no_grad():
+        chunk = loaded.sample_chunk(window, noise=noise)
+        by_student = noise + loaded.model.velocity(
+            noise, torch.zeros(1), torch.ones(1), loaded.model.encode(window)
+        )
+    assert torch.allclose(chunk, by_student, atol=1e-6)

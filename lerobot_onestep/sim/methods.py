@@ -124,7 +124,9 @@ METHOD_HELP = (
     "NNN steps, --policy.consistency_warmup_steps; _l1 regresses it with absolute error, --policy.consistency_loss=l1), onestep_flow_2stage (two-stage "
     "distillation: the distillation recipe with the task's finished fm run, trained first for --steps steps, as "
     "its frozen teacher and initial weights; its steps count the student's only; it takes onestep_flow_distill's "
-    "_qNN / _wNNN / _l1 suffixes, e.g. onestep_flow_2stage_w500_l1 for the default's objective), onestep_flow_meanflow (MeanFlow's "
+    "_qNN / _wNNN / _l1 suffixes, e.g. onestep_flow_2stage_w500_l1 for the default's objective), onestep_flow_freezeNN (two-stage "
+    "distillation in one run: the defaults with --policy.teacher_freeze_step at NN% of --steps, flow matching before it, "
+    "the frozen EMA as the teacher after it, acting with the student's weights), onestep_flow_meanflow (MeanFlow's "
     "average-velocity target, the EMA teacher's instantaneous velocity, query coverage; onestep_flow_meanflow_data "
     "with the sample's x1 - x0 instead, as MeanFlow and MP1), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
     "consistency target, 1 NFE), +rcaf / +dtfc / +cfm (plain FM plus one of the paper's terms, 1 NFE), -rcaf / "
@@ -155,6 +157,8 @@ class Method:
     eval_config: tuple[tuple[str, object], ...] = ()
     # The method whose run's finished checkpoint is this run's frozen teacher (`--policy.teacher_path`).
     teacher: str | None = None
+    # The share of the run's steps before its EMA freezes into the teacher (`--policy.teacher_freeze_step`).
+    freeze_fraction: float | None = None
 
     @property
     def policy_type(self) -> str | None:
@@ -176,6 +180,7 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
     unsized: tuple[str, ...] = ()  # flags that stay the same at every size
     eval_config: tuple[tuple[str, object], ...] = ()
     teacher = None
+    freeze_fraction = None
     if at and not nfe_text.isdigit():
         raise ValueError(f"Method {name!r}: the part after '@' must be a number of inference steps.")
     if tilde:
@@ -216,6 +221,11 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         run, flags, nfe = base, (*ONESTEP_FLAGS, *policy_flags(recipe)), 1
         if match.group(1) == "2stage":
             teacher = "fm10"
+    elif match := re.fullmatch(r"onestep_flow_freeze(\d+)", base):
+        percent = int(match.group(1))
+        if not 0 < percent < 100:
+            raise ValueError(f"Method {name!r}: the freeze point _freezeNN is a percentage of the run in (0, 100); got {percent}.")
+        run, flags, nfe, freeze_fraction = base, ONESTEP_FLAGS, 1, percent / 100
     elif match := re.fullmatch(r"onestep_flow_meanflow(_data)?", base):
         recipe = dict(MEANFLOW_OBJECTIVE)
         if match.group(1):
@@ -278,7 +288,7 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         raise ValueError(f"Method {name!r}: ACT decodes a chunk in one forward pass; expected 1 NFE, got {nfe}.")
     method = Method(
         name=name.strip(), run=run, train_flags=tuple(flags), num_inference_steps=nfe, eval_config=eval_config,
-        teacher=teacher,
+        teacher=teacher, freeze_fraction=freeze_fraction,
     )
     if tilde:
         if method.policy_type != "onestep_flow":
@@ -314,11 +324,14 @@ def short_run_flags(method: Method, steps: int) -> tuple[str, ...]:
     from 0.84 to 0.94 (50 episodes each). (Its LR schedule is scaled to the run by LeRobot already.)
     diffusion: LeRobot's 500 warm-up steps are capped at 5% of the run; its learning rate is kept.
     act: runs shorter than SHORT_RUN_STEPS use ACT_SHORT_RUN_LR (the backbone's too, for cameras).
+    A method with a `freeze_fraction` gets its `teacher_freeze_step` as that share of `steps` (at least 1).
     """
     if method.policy_type == "onestep_flow":
         flags = [f"--policy.freq_warmup_steps={steps // 5}"]
         if steps < SHORT_RUN_STEPS:
             flags.append(f"--policy.optimizer_lr={SHORT_RUN_LR}")
+        if method.freeze_fraction is not None:
+            flags.append(f"--policy.teacher_freeze_step={max(1, round(steps * method.freeze_fraction))}")
         return tuple(flags)
     if method.policy_type == "diffusion":
         return (f"--policy.scheduler_warmup_steps={min(500, steps // 20)}",)
