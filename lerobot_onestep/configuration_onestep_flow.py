@@ -568,9 +568,13 @@ class OneStepFlowConfig(PreTrainedConfig):
             "teacher_freeze_step",
             is_int(self.teacher_freeze_step)
             and self.teacher_freeze_step >= 0
-            and (self.teacher_freeze_step == 0 or (self.use_rcaf and self.teacher_path is None)),
-            "an integer >= 0, and 0 unless use_rcaf=True and teacher_path is None (the frozen EMA serves the "
-            "consistency part, in place of a teacher checkpoint)",
+            and (self.teacher_freeze_step == 0
+                 or (self.use_rcaf and self.teacher_path is None and not self.span_queries())),
+            "an integer >= 0, and 0 unless use_rcaf=True, teacher_path is None (the frozen EMA serves the "
+            "consistency part, in place of a teacher checkpoint) and the target queries the teacher at dt = 0 only "
+            f"(the EMA learnt no spans before the freeze; this config queries spans with {self.span_queries()}): "
+            "the distillation recipe, the default's --policy.rcaf_anchor=model --policy.rcaf_form=direct "
+            "--policy.rcaf_tail=instantaneous",
         )
         check("freq_weight", is_real(self.freq_weight) and self.freq_weight >= 0, "a number >= 0")
         check("freq_warmup_steps", is_int(self.freq_warmup_steps) and self.freq_warmup_steps >= 0, "an integer >= 0")
@@ -605,6 +609,19 @@ class OneStepFlowConfig(PreTrainedConfig):
     def uses_consistency(self) -> bool:
         """Whether training conditions the network on spans dt > 0 (and sampling therefore uses them)."""
         return self.use_rcaf
+
+    def span_queries(self) -> list[str]:
+        """The settings under which the consistency target queries its teacher at spans dt > 0, which a teacher
+        trained by flow matching alone (a `teacher_path` with use_rcaf=False, or the EMA frozen at
+        `teacher_freeze_step`) never learnt; empty for the distillation recipe (the default)."""
+        if self.consistency_target != "rcaf":
+            return [f"consistency_target={self.consistency_target!r}"]
+        out = []
+        if self.rcaf_form == "residual":
+            out.append("rcaf_form='residual' (its long-span prediction)")
+        if self.rcaf_tail == "span":
+            out.append("rcaf_tail='span'")
+        return out
 
     def min_batch_size(self) -> int:
         """Smallest batch `forward` can split into a flow part (>= 2 for in-batch negatives) and the rest."""

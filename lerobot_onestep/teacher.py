@@ -27,15 +27,8 @@ ARCHITECTURE_FIELDS = (
 
 def span_queries(config: OneStepFlowConfig) -> list[str]:
     """The settings of `config` under which its consistency target queries the teacher at spans dt > 0,
-    which a flow-matching teacher (use_rcaf=False) never learnt."""
-    if config.consistency_target != "rcaf":
-        return [f"consistency_target={config.consistency_target!r}"]
-    out = []
-    if config.rcaf_form == "residual":
-        out.append("rcaf_form='residual' (its long-span prediction)")
-    if config.rcaf_tail == "span":
-        out.append("rcaf_tail='span'")
-    return out
+    which a flow-matching teacher (use_rcaf=False) never learnt (`OneStepFlowConfig.span_queries`)."""
+    return config.span_queries()
 
 
 def _features(config: OneStepFlowConfig) -> dict[str, tuple]:

@@ -285,3 +285,10 @@ def test_teacher_freeze_step_needs_the_consistency_part_and_no_teacher_checkpoin
         OneStepFlowConfig(teacher_freeze_step=10, use_rcaf=False)
     with pytest.raises(OneStepFlowConfigError, match="teacher_freeze_step.*teacher_path is None"):
         OneStepFlowConfig(teacher_freeze_step=10, teacher_path="outputs/train/fm")
+    # The EMA learnt no spans before the freeze: a target that queries them is refused, naming the settings.
+    for fields, named in (({"rcaf_tail": "span"}, "rcaf_tail='span'"), ({"rcaf_form": "residual"}, "residual"),
+                          ({"consistency_target": "maniflow", "consistency_loss": "l2"}, "maniflow")):
+        with pytest.raises(OneStepFlowConfigError, match=f"teacher_freeze_step.*{named}"):
+            OneStepFlowConfig(teacher_freeze_step=10, **fields)
+    with pytest.raises(OneStepFlowConfigError, match="teacher_freeze_step"):
+        OneStepFlowConfig.paper_preset(teacher_freeze_step=10)
