@@ -270,6 +270,12 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         `teacher_freeze_step` K, where the EMA is the frozen flow-matching teacher and the student acts."""
         return self.config.use_ema_for_inference and not self.teacher_frozen()
 
+    def queries_spans(self) -> bool:
+        """Whether sampling queries the span dt = 1/N (the network was trained on spans) or dt = 0 (flow
+        matching): a `teacher_freeze_step` run has trained no span before its step K."""
+        freeze = self.config.teacher_freeze_step
+        return self.config.uses_consistency and not (freeze > 0 and int(self.optimizer_step.item()) < freeze)
+
     def consistency_teacher(self, device: torch.device) -> OneStepFlowModel:
         """The network that builds the consistency target: the EMA teacher, or with `teacher_path` the frozen
         finished checkpoint (loaded and checked on first use; see `lerobot_onestep.teacher`)."""
@@ -401,7 +407,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                 raise ValueError(f"noise has shape {tuple(noise.shape)}; expected {shape}.")
             x = noise.to(device=cond.device, dtype=cond.dtype)
         step = 1.0 / num_steps
-        dt = torch.full((b,), step if self.config.uses_consistency else 0.0, device=cond.device)
+        dt = torch.full((b,), step if self.queries_spans() else 0.0, device=cond.device)
         path = [x]
         for i in range(num_steps):
             t = torch.full((b,), i * step, device=cond.device)

@@ -173,8 +173,18 @@ def test_teacher_freeze_step_trains_flow_matching_then_distils_from_the_frozen_e
         policy.update()
         return info
 
+    window = policy._observation_window({"observation.state": batch["observation.state"][:1, -1]})
+    noise = torch.randn(1, config.horizon, config.action_feature.shape[0])
+
+    def one_step(model, dt):
+        with torch.no_grad():
+            return noise + model.velocity(noise, torch.zeros(1), torch.full((1,), dt), model.encode(window))
+
     for k in range(3):  # before K: flow matching over the whole batch, the EMA follows the student
         assert policy.acts_with_ema() and policy._acting_model() is policy.ema_model
+        # It samples as flow matching does, at dt = 0: no span has been trained yet.
+        with torch.no_grad():
+            assert torch.allclose(policy.sample_chunk(window, noise=noise, num_steps=1), one_step(policy.ema_model, 0.0))
         ema_before = policy.ema_model.ditx.head.weight.clone()
         info = step()
         assert "loss_rcaf" not in info and "consistency_target_weight" not in info, k
@@ -203,11 +213,6 @@ def test_teacher_freeze_step_trains_flow_matching_then_distils_from_the_frozen_e
     assert not loaded.acts_with_ema() and loaded._acting_model() is loaded.model
     weights = teacher_state(tmp_path / "run", loaded.config)
     assert torch.equal(weights["ditx.head.weight"], policy.model.ditx.head.weight)
-    noise = torch.randn(1, config.horizon, config.action_feature.shape[0])
-    window = loaded._observation_window({"observation.state": batch["observation.state"][:1, -1]})
     with torch.no_grad():
-        chunk = loaded.sample_chunk(window, noise=noise)
-        by_student = noise + loaded.model.velocity(
-            noise, torch.zeros(1), torch.ones(1), loaded.model.encode(window)
-        )
-    assert torch.allclose(chunk, by_student, atol=1e-6)
+        chunk = loaded.sample_chunk(window, noise=noise, num_steps=1)
+    assert torch.allclose(chunk, one_step(loaded.model, 1.0), atol=1e-6)  # past K: the student, at dt = 1
