@@ -180,8 +180,12 @@ def test_teacher_freeze_step_trains_flow_matching_then_distils_from_the_frozen_e
         with torch.no_grad():
             return noise + model.velocity(noise, torch.zeros(1), torch.full((1,), dt), model.encode(window))
 
+    with torch.no_grad():  # an EMA whose velocity depends on dt (adaLN-Zero starts blind to t and dt)
+        for p in policy.ema_model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    assert not torch.allclose(one_step(policy.ema_model, 0.0), one_step(policy.ema_model, 1.0))
     for k in range(3):  # before K: flow matching over the whole batch, the EMA follows the student
-        assert policy.acts_with_ema() and policy._acting_model() is policy.ema_model
+        assert policy.acts_with_ema() and policy._acting_model() is policy.ema_model and not policy.queries_spans()
         # It samples as flow matching does, at dt = 0: no span has been trained yet.
         with torch.no_grad():
             assert torch.allclose(policy.sample_chunk(window, noise=noise, num_steps=1), one_step(policy.ema_model, 0.0))
@@ -192,7 +196,7 @@ def test_teacher_freeze_step_trains_flow_matching_then_distils_from_the_frozen_e
     assert not torch.equal(policy.model.ditx.head.weight, policy.ema_model.ditx.head.weight)
     frozen = {k: v.clone() for k, v in policy.ema_model.state_dict().items()}
     # At K the student starts from the EMA, which no longer moves; the consistency part trains, warmed up from K.
-    assert not policy.acts_with_ema() and policy._acting_model() is policy.model
+    assert not policy.acts_with_ema() and policy._acting_model() is policy.model and policy.queries_spans()
     loss, info = policy.forward(batch)
     for name, value in frozen.items():
         assert torch.equal(policy.model.state_dict()[name], value), name
