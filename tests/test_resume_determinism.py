@@ -37,11 +37,15 @@ def losses_in(log: str) -> dict[int, str]:
     return {int(m.group(1)): m.group(2) for m in re.finditer(r"step:(\d+) .*?loss:([0-9.]+)", log)}
 
 
-def test_resumed_run_equals_uninterrupted_run(image_dataset, tmp_path):
+# With teacher_freeze_step=2 the run resumes exactly at the freeze: the copy of the EMA into the student and
+# the frozen EMA must come out as in the uninterrupted run.
+@pytest.mark.parametrize("extra", [[], ["--policy.teacher_freeze_step=2"]], ids=["one-stage", "freeze-at-resume"])
+def test_resumed_run_equals_uninterrupted_run(image_dataset, tmp_path, extra):
     train = lerobot_cli("lerobot-train")
     data = f"--dataset.root={image_dataset}"
-    full = run_cli([train, *COMMON, data, f"--output_dir={tmp_path / 'full'}", "--steps=4", "--save_freq=4"], tmp_path)
-    half = run_cli([train, *COMMON, data, f"--output_dir={tmp_path / 'half'}", "--steps=2", "--save_freq=2"], tmp_path)
+    common = [*COMMON, *extra]
+    full = run_cli([train, *common, data, f"--output_dir={tmp_path / 'full'}", "--steps=4", "--save_freq=4"], tmp_path)
+    half = run_cli([train, *common, data, f"--output_dir={tmp_path / 'half'}", "--steps=2", "--save_freq=2"], tmp_path)
     config = tmp_path / "half" / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     rest = run_cli([train, f"--config_path={config}", "--resume=true", "--steps=4", "--save_freq=2"], tmp_path)
 
@@ -58,3 +62,8 @@ def test_resumed_run_equals_uninterrupted_run(image_dataset, tmp_path):
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=1e-6, msg=key)
     assert int(b["optimizer_step"]) == 4
+    if extra:  # frozen from step 2 on: the EMA saved at step 4 is the one saved at step 2
+        frozen = load_file(tmp_path / "half" / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors")
+        ema = [k for k in a if k.startswith("ema_model.")]
+        assert ema and all(torch.equal(a[k], frozen[k]) for k in ema)
+        assert any(not torch.equal(a[k], frozen[k]) for k in a if k.startswith("model."))
