@@ -610,6 +610,11 @@ class OneStepFlowConfig(PreTrainedConfig):
         """Whether training conditions the network on spans dt > 0 (and sampling therefore uses them)."""
         return self.use_rcaf
 
+    def teacher_frozen_at(self, step: int) -> bool:
+        """Whether at optimizer step `step` a `teacher_freeze_step` run has frozen its EMA into the teacher
+        (step >= K > 0); False when the field is off."""
+        return self.teacher_freeze_step > 0 and step >= self.teacher_freeze_step
+
     def span_queries(self) -> list[str]:
         """The settings under which the consistency target queries its teacher at spans dt > 0, which a teacher
         trained by flow matching alone (a `teacher_path` with use_rcaf=False, or the EMA frozen at

@@ -57,6 +57,13 @@ def nonfinite_frames(batch: dict[str, Tensor], key: str, first_offset: int) -> s
     return f" at dataset {'; '.join(places[:5])}{more}"
 
 
+@torch.no_grad()
+def _copy_weights(target: nn.Module, source: nn.Module) -> None:
+    """Copy `source`'s parameters and buffers into `target`'s, in place (an optimizer keeps its parameters)."""
+    for mine, theirs in zip(target.state_dict().values(), source.state_dict().values(), strict=True):
+        mine.copy_(theirs)
+
+
 class OneStepFlowModel(nn.Module):
     """The velocity field v(x_t, t, dt, c): observation encoder + DiTX. The EMA teacher is a copy of it."""
 
@@ -262,8 +269,11 @@ class OneStepFlowPolicy(PreTrainedPolicy):
 
     def teacher_frozen(self) -> bool:
         """Whether a `teacher_freeze_step` run has reached its step K: the EMA is then the frozen teacher."""
-        freeze = self.config.teacher_freeze_step
-        return freeze > 0 and int(self.optimizer_step.item()) >= freeze
+        return self.config.teacher_frozen_at(int(self.optimizer_step.item()))
+
+    def before_freeze(self) -> bool:
+        """Whether a `teacher_freeze_step` run is still before its step K (flow matching only)."""
+        return self.config.teacher_freeze_step > 0 and not self.teacher_frozen()
 
     def acts_with_ema(self) -> bool:
         """Whether the policy acts with the EMA's weights: `use_ema_for_inference`, except past a
@@ -273,8 +283,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
     def queries_spans(self) -> bool:
         """Whether sampling queries the span dt = 1/N (the network was trained on spans) or dt = 0 (flow
         matching): a `teacher_freeze_step` run has trained no span before its step K."""
-        freeze = self.config.teacher_freeze_step
-        return self.config.uses_consistency and not (freeze > 0 and int(self.optimizer_step.item()) < freeze)
+        return self.config.uses_consistency and not self.before_freeze()
 
     def consistency_teacher(self, device: torch.device) -> OneStepFlowModel:
         """The network that builds the consistency target: the EMA teacher, or with `teacher_path` the frozen
@@ -300,8 +309,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         its parameters); done once, by the first optimizer step of a run with `teacher_path`."""
         teacher = self.consistency_teacher(device)
         for module in (self.model, self.ema_model):
-            for mine, theirs in zip(module.state_dict().values(), teacher.state_dict().values(), strict=True):
-                mine.copy_(theirs)
+            _copy_weights(module, teacher)
         logger.info("onestep_flow: student initialised from the teacher %s.", self._frozen_teacher_path)
 
     @torch.no_grad()
@@ -309,8 +317,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         """Copy the EMA's weights into the student (in place, so the optimizer keeps its parameters): done by
         the training forward of step K = `teacher_freeze_step`, the first one with the EMA frozen (the same
         copy again, should that step run more than one forward)."""
-        for mine, theirs in zip(self.model.state_dict().values(), self.ema_model.state_dict().values(), strict=True):
-            mine.copy_(theirs)
+        _copy_weights(self.model, self.ema_model)
         if not getattr(self, "_logged_freeze", False):
             logger.info(
                 "onestep_flow: step %d (teacher_freeze_step): the EMA is now the frozen teacher and the student "
@@ -500,9 +507,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         # flow part only, with plain flow matching below 2 samples, instead of ending the run.
         undersized = b < cfg.min_batch_size()
         # `teacher_freeze_step` K: flow matching over the whole batch before K, the consistency part from K.
-        freeze = cfg.teacher_freeze_step
-        before_freeze = freeze > 0 and int(self.optimizer_step.item()) < freeze
-        use_consistency = cfg.uses_consistency and not undersized and not before_freeze
+        use_consistency = cfg.uses_consistency and not undersized and not self.before_freeze()
         use_cfm = cfg.use_cfm and b >= 2
         if undersized:
             logger.warning(
@@ -520,7 +525,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         if cfg.teacher_path is not None and int(self.optimizer_step.item()) == 0 and self.training:
             self.initialise_from_teacher(device)
         # In one run (`teacher_freeze_step`), the student starts its distillation from the frozen EMA's weights.
-        if freeze > 0 and int(self.optimizer_step.item()) == freeze and self.training:
+        if cfg.teacher_freeze_step > 0 and int(self.optimizer_step.item()) == cfg.teacher_freeze_step and self.training:
             self.initialise_from_frozen_ema()
 
         # 1. Encode observations once; every student call below reuses these tokens.
@@ -582,8 +587,8 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                 # MeanFlow: the target is built from the network's own derivative, and the EMA's lag keeps it
                 # from moving with every step it drives (as in consistency training); the warmed-up EMA tracks
                 # the student closely early on, and at convergence the two are the same fixed point. A frozen
-                # `teacher_path` checkpoint must have learnt spans (`teacher.span_queries`); its field is then
-                # the one the identity is taken of.
+                # `teacher_path` checkpoint must have learnt spans (`OneStepFlowConfig.span_queries`); its field
+                # is then the one the identity is taken of.
                 x_s, v_target_c = losses.meanflow_target(
                     teacher, x0_c, x1_c, t_s, span, velocity=cfg.meanflow_velocity
                 )

@@ -25,12 +25,6 @@ ARCHITECTURE_FIELDS = (
 )
 
 
-def span_queries(config: OneStepFlowConfig) -> list[str]:
-    """The settings of `config` under which its consistency target queries the teacher at spans dt > 0,
-    which a flow-matching teacher (use_rcaf=False) never learnt (`OneStepFlowConfig.span_queries`)."""
-    return config.span_queries()
-
-
 def _features(config: OneStepFlowConfig) -> dict[str, tuple]:
     features = {**(config.input_features or {}), **(config.output_features or {})}
     return {key: (ft.type.value if hasattr(ft.type, "value") else str(ft.type), tuple(ft.shape)) for key, ft in features.items()}
@@ -80,7 +74,7 @@ def load_teacher_config(path: str | Path, student: OneStepFlowConfig) -> OneStep
             f"OneStepFlowConfig.teacher_path={str(path)!r} does not match the student: " + "; ".join(differ)
             + ". Train the student with the teacher's architecture and on the teacher's dataset."
         )
-    if not teacher.use_rcaf and (queries := span_queries(student)):
+    if not teacher.use_rcaf and (queries := student.span_queries()):
         raise ValueError(
             f"OneStepFlowConfig.teacher_path={str(path)!r} is a flow-matching checkpoint (use_rcaf=False), which "
             f"never learnt span-conditioned velocities, but the student's target queries them: {', '.join(queries)}. "
@@ -102,7 +96,7 @@ def teacher_state(path: str | Path, teacher: OneStepFlowConfig) -> dict[str, Ten
     except Exception as err:  # truncated or corrupt
         raise ValueError(f"OneStepFlowConfig.teacher_path: could not read {model_file}: {err}") from None
     step = state.get("optimizer_step")
-    frozen = teacher.teacher_freeze_step > 0 and step is not None and int(step) >= teacher.teacher_freeze_step
+    frozen = step is not None and teacher.teacher_frozen_at(int(step))
     prefix = "ema_model." if teacher.use_ema_for_inference and not frozen else "model."
     weights = {k.removeprefix(prefix): v for k, v in state.items() if k.startswith(prefix)}
     if not weights:
