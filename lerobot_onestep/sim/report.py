@@ -135,7 +135,6 @@ def plot_success(rows: Sequence[dict[str, Any]], path: str | Path, title: str = 
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     methods = list(dict.fromkeys(r["method"] for r in rows))
@@ -153,7 +152,7 @@ def plot_success(rows: Sequence[dict[str, Any]], path: str | Path, title: str = 
             heights.append(r["success_rate"])
             errors[0].append(below)
             errors[1].append(above)
-        ax.bar(xs, heights, width=width * 0.95, yerr=np.array(errors), capsize=3, label=method)
+        ax.bar(xs, heights, width=width * 0.95, yerr=errors, capsize=3, label=method)  # lists: a 2 x 1 array warns in matplotlib
     ax.set_xticks(range(len(tasks)), tasks)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (95% CI)")
