@@ -258,8 +258,8 @@ class OneStepFlowConfig(PreTrainedConfig):
             Measured with weight 1: at 10,000 steps the wall task 0.98 on three seeds at route-share
             distance 0.11 / 0.16 / 0.14 (the default: 1.00 / 0.98 / 0.92 at 0.25 / 0.27 / 0.18) and the
             point mass 0.95 at 0.12 on one seed (the default: 0.94 at 0.11); at 3,000 steps the point mass
-            0.92 against 0.82 on average over three seeds. Not the default yet: the point mass's other
-            seeds at 10,000 steps and the unimodal tasks are not measured with it;
+            0.92 against 0.82 on average over three seeds. Not the default: at 3,000 steps it costs the
+            unimodal tasks (push-v3 0.69 against 0.96, SO-101 0.41 against 0.54, three seeds);
             docs/benchmarks.md, "An energy-distance term on the one-step map".
         energy_draws: Noise draws per observation for `energy_weight` (an integer >= 2: the term compares the
             student's draws with each other). Default 2. Ignored while `energy_weight` is 0.
