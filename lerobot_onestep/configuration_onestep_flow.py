@@ -263,6 +263,11 @@ class OneStepFlowConfig(PreTrainedConfig):
             docs/benchmarks.md, "An energy-distance term on the one-step map".
         energy_draws: Noise draws per observation for `energy_weight` (an integer >= 2: the term compares the
             student's draws with each other). Default 2. Ignored while `energy_weight` is 0.
+        energy_power: Exponent b on each chunk distance in the energy term, in (0, 2) (`losses.energy_distance`):
+            1 (the default) is the energy distance, whose per-sample pull and push keep their size however well
+            the student's chunks already match the teacher's; b > 1 is the generalized energy distance, whose
+            force fades with the chunks' spread (2 would compare only the means, and is refused). Ignored while
+            `energy_weight` is 0. Measured in docs/benchmarks.md, "An energy-distance term on the one-step map".
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
             variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.
@@ -377,6 +382,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     consistency_loss: str = DEFAULT_OBJECTIVE["consistency_loss"]
     energy_weight: float = 0.0
     energy_draws: int = 2
+    energy_power: float = 1.0
     meanflow_velocity: str = "model"
     meanflow_loss_power: float = 1.0
     freq_weight: float = 0.2
@@ -559,6 +565,11 @@ class OneStepFlowConfig(PreTrainedConfig):
             "one-step map with the RCAF target)",
         )
         check("energy_draws", is_int(self.energy_draws) and self.energy_draws >= 2, "an integer >= 2")
+        check(
+            "energy_power",
+            is_real(self.energy_power) and 0 < self.energy_power < 2,
+            "a number in (0, 2) (at 2 the energy distance compares only the means)",
+        )
         check("meanflow_velocity", self.meanflow_velocity in MEANFLOW_VELOCITIES, f"one of {MEANFLOW_VELOCITIES}")
         check("meanflow_loss_power", is_real(self.meanflow_loss_power) and self.meanflow_loss_power >= 0, "a number >= 0")
         check("cfm_negatives", self.cfm_negatives in CFM_NEGATIVES, f"one of {CFM_NEGATIVES}")

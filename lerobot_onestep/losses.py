@@ -348,13 +348,21 @@ def rcaf_loss(v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None, *, 
 # ========= Energy distance: the one-step map's chunks against the teacher's, per observation ============
 
 
-def energy_distance(samples: Tensor, reference: Tensor, valid: Tensor | None = None) -> Tensor:
+def energy_distance(
+    samples: Tensor, reference: Tensor, valid: Tensor | None = None, *, power: float = 1.0
+) -> Tensor:
     """Energy distance between two sets of action chunks drawn for each observation (not in the paper).
 
     For each group g (one observation), ``samples[g]`` holds M chunks of one distribution (the student's
     one-step map from M noise draws) and ``reference[g]`` N chunks of another (the teacher's), and
 
-        D^2 = 2 E||X - Y|| - E||X - X'|| - E||Y - Y'||       (Szekely and Rizzo's energy distance)
+        D^2 = 2 E||X - Y||^b - E||X - X'||^b - E||Y - Y'||^b       (Szekely and Rizzo's energy distance)
+
+    with b = ``power`` in (0, 2): b = 1 is the energy distance, other b its generalized form, which also
+    vanishes only for equal distributions (at b = 2 it reduces to 2 ||E X - E Y||^2, the means alone, so 2 is
+    refused). The value is homogeneous of degree b in the chunks, so its gradient is of degree b - 1: at b = 1
+    a sample's pull and push keep their size however close the two sets are, for b > 1 they fade with the
+    sets' spread.
 
     with each expectation over the group's pairs, E||X - X'|| and E||Y - Y'|| over distinct pairs only (the
     unbiased U-statistic, so a single estimate can be slightly negative). ||.|| is the RMS distance over the
@@ -368,10 +376,13 @@ def energy_distance(samples: Tensor, reference: Tensor, valid: Tensor | None = N
         samples: (G, M, H, D) chunks, M >= 2 per group.
         reference: (G, N, H, D) chunks, N >= 1 per group (N >= 2 for the last term; it is 0 for N = 1).
         valid: optional (G, H) mask of the group's real horizon steps (the observation's, shared by its chunks).
+        power: the exponent b on each distance, in (0, 2). Default 1.
 
     Returns:
         A scalar, the mean of the per-group estimates.
     """
+    if not 0.0 < power < 2.0:
+        raise ValueError(f"power must be in (0, 2), got {power}")
     if samples.dim() != 4 or reference.dim() != 4:
         raise ValueError(
             f"samples and reference must have shape (G, M, H, D), got {tuple(samples.shape)} and "
@@ -397,9 +408,10 @@ def energy_distance(samples: Tensor, reference: Tensor, valid: Tensor | None = N
     count = (weights.sum(dim=1) * dim).clamp_min(1.0)[:, None, None]
 
     def rms_distances(a: Tensor, b: Tensor) -> Tensor:
+        """||a_i - b_j||^power for every pair, ||.|| the RMS distance."""
         diff = a[:, :, None] - b[:, None, :]
         # The small constant keeps the gradient finite where two chunks coincide.
-        return (diff.square().sum(dim=(-2, -1)) / count + 1e-12).sqrt()
+        return (diff.square().sum(dim=(-2, -1)) / count + 1e-12).pow(power / 2)
 
     def mean_distinct(pairwise: Tensor) -> Tensor:
         n = pairwise.shape[1]

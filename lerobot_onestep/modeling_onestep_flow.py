@@ -677,7 +677,9 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                 shape = (n_cons, cfg.energy_draws, *x1.shape[1:])
                 student_chunks = (x_s[n_cons:] + v_s[n_cons:]).reshape(shape)
                 teacher_chunks = (x_s[n_cons:] + v_target_c[n_cons:]).reshape(shape)
-                loss_energy = losses.energy_distance(student_chunks, teacher_chunks, valid=valid[cons])
+                loss_energy = losses.energy_distance(
+                    student_chunks, teacher_chunks, valid=valid[cons], power=cfg.energy_power
+                )
                 total = total + cfg.energy_weight * loss_energy
                 info["loss_energy"] = loss_energy.item()
                 v_s, v_target_c = v_s[:n_cons], v_target_c[:n_cons]

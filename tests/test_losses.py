@@ -873,12 +873,12 @@ def test_meanflow_loss_weights_each_sample_by_its_detached_error() -> None:
 # ========= energy distance =========
 
 
-def _energy_by_loops(samples, reference, valid):
+def _energy_by_loops(samples, reference, valid, power=1.0):
     """The energy distance of one group, by explicit loops over its pairs (RMS distance on real steps)."""
     real = valid.bool()
 
     def dist(a, b):
-        return (a[real] - b[real]).square().mean().sqrt()
+        return (a[real] - b[real]).square().mean().sqrt() ** power
 
     m, n = len(samples), len(reference)
     cross = sum(dist(x, y) for x in samples for y in reference) / (m * n)
@@ -898,6 +898,9 @@ def test_energy_distance_matches_its_formula_per_group_on_the_real_steps() -> No
     reference[1, :, 3:] = -1e6
     expected = torch.stack([_energy_by_loops(samples[i], reference[i], valid[i]) for i in range(3)]).mean()
     torch.testing.assert_close(energy_distance(samples, reference, valid), expected)
+    for power in (0.5, 1.5):  # the generalized form: each distance to the power b
+        expected = torch.stack([_energy_by_loops(samples[i], reference[i], valid[i], power) for i in range(3)]).mean()
+        torch.testing.assert_close(energy_distance(samples, reference, valid, power=power), expected)
     # A hand case: one step, one dimension, samples {0, 2} against {1, 3}: 2 * 1.5 - 2 - 2.
     hand = energy_distance(torch.tensor([0.0, 2.0]).view(1, 2, 1, 1), torch.tensor([1.0, 3.0]).view(1, 2, 1, 1))
     torch.testing.assert_close(hand, torch.tensor(-1.0), atol=1e-5, rtol=0)
@@ -934,6 +937,25 @@ def test_energy_distance_gradient_moves_a_collapsed_set_onto_the_missing_mode() 
     route = samples.detach().mean(dim=(2, 3)).flatten()
     assert int((route < -0.5).sum()) == 2  # a quarter of 8, as in the reference
     assert int((route > 0.5).sum()) == 6
+
+
+def test_energy_distance_force_fades_with_the_spread_only_above_power_one() -> None:
+    # Two sets that agree in distribution but not sample by sample, shrunk together by c: the value is
+    # homogeneous of degree b, so each sample's gradient scales by c^(b - 1).
+    g = torch.Generator().manual_seed(3)
+    samples, reference = torch.randn(4, 2, 6, 2, generator=g), torch.randn(4, 2, 6, 2, generator=g)
+
+    def force(scale: float, power: float) -> float:
+        x = (scale * samples).requires_grad_(True)
+        energy_distance(x, scale * reference, power=power).backward()
+        return x.grad.norm().item()
+
+    for power, expected in ((1.0, 1.0), (1.5, 0.01**0.5), (1.9, 0.01**0.9)):
+        assert force(0.01, power) / force(1.0, power) == pytest.approx(expected, rel=1e-3)
+    # At b = 2 the distance compares only the means, so it is refused, as is b <= 0 or a NaN.
+    for power in (2.0, 0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match=r"power must be in \(0, 2\)"):
+            energy_distance(samples, reference, power=power)
 
 
 def test_energy_distance_gradient_is_finite_and_bad_shapes_are_refused() -> None:

@@ -727,15 +727,15 @@ def test_energy_term_compares_the_one_step_map_with_the_teachers_chunks_per_obse
     calls = []
     real = losses.energy_distance
 
-    def spy(samples, reference, valid=None):
-        value = real(samples, reference, valid)
-        calls.append((samples, reference, valid, value))
+    def spy(samples, reference, valid=None, *, power=1.0):
+        value = real(samples, reference, valid, power=power)
+        calls.append((samples, reference, valid, value, power))
         return value
 
     monkeypatch.setattr(losses, "energy_distance", spy)
     runs = {}
     for weight in (0.0, 2.0):
-        policy = make_policy(state_features, energy_weight=weight, energy_draws=3).train()
+        policy = make_policy(state_features, energy_weight=weight, energy_draws=3, energy_power=1.5).train()
         randomise_heads(policy)
         policy.optimizer_step.fill_(1000)  # past the warm-up: the teacher's own target
         sizes, io = [], {}
@@ -745,7 +745,8 @@ def test_energy_term_compares_the_one_step_map_with_the_teachers_chunks_per_obse
         runs[weight] = (*policy.forward(batch), sizes, io, teacher[0])
     (loss0, info0, sizes0, _, teacher0), (loss2, info2, sizes2, io, teacher2) = runs[0.0], runs[2.0]
     assert len(calls) == 1 and "loss_energy" not in info0
-    samples, reference, valid, value = calls[0]
+    samples, reference, valid, value, power = calls[0]
+    assert power == 1.5  # the config's exponent reaches the term
     # 6 flow samples at t_a and t_b + the 2-sample consistency part + 3 draws for each of its 2 observations,
     # still one student call; the draws join the teacher's target calls instead of adding calls.
     assert sizes0 == [6 + 6 + 2] and sizes2 == [6 + 6 + 2 + 6]
