@@ -268,6 +268,10 @@ class OneStepFlowConfig(PreTrainedConfig):
             the student's chunks already match the teacher's; b > 1 is the generalized energy distance, whose
             force fades with the chunks' spread (2 would compare only the means, and is refused). Ignored while
             `energy_weight` is 0. Measured in docs/benchmarks.md, "An energy-distance term on the one-step map".
+        energy_start_step: Optimizer step from which the energy term is added (an integer >= 0; 0, the default:
+            from the first step). Before it the step is the same as without the term, and costs the same. A
+            late start leaves the early learning to the rest of the objective. Ignored while `energy_weight`
+            is 0.
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
             variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.
@@ -383,6 +387,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     energy_weight: float = 0.0
     energy_draws: int = 2
     energy_power: float = 1.0
+    energy_start_step: int = 0
     meanflow_velocity: str = "model"
     meanflow_loss_power: float = 1.0
     freq_weight: float = 0.2
@@ -570,6 +575,7 @@ class OneStepFlowConfig(PreTrainedConfig):
             is_real(self.energy_power) and 0 < self.energy_power < 2,
             "a number in (0, 2) (at 2 the energy distance compares only the means)",
         )
+        check("energy_start_step", is_int(self.energy_start_step) and self.energy_start_step >= 0, "an integer >= 0")
         check("meanflow_velocity", self.meanflow_velocity in MEANFLOW_VELOCITIES, f"one of {MEANFLOW_VELOCITIES}")
         check("meanflow_loss_power", is_real(self.meanflow_loss_power) and self.meanflow_loss_power >= 0, "a number >= 0")
         check("cfm_negatives", self.cfm_negatives in CFM_NEGATIVES, f"one of {CFM_NEGATIVES}")

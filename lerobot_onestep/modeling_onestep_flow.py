@@ -259,6 +259,12 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         steps = int(self.optimizer_step.item()) - self.config.teacher_freeze_step
         return min(1.0, max(0, steps) / self.config.consistency_warmup_steps)
 
+    def energy_active(self) -> bool:
+        """Whether this step adds the energy term: `energy_weight` > 0 and the optimizer step has reached
+        `energy_start_step`."""
+        cfg = self.config
+        return cfg.energy_weight > 0 and int(self.optimizer_step.item()) >= cfg.energy_start_step
+
     def curriculum_alpha(self) -> float:
         """DTFC curriculum alpha_curr = min(1, step / freq_warmup_steps) in optimizer steps."""
         if self.config.freq_warmup_steps == 0:
@@ -571,7 +577,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                 at_query = torch.rand(n_cons, generator=gen, device=device) < cfg.rcaf_query_fraction
                 span = torch.where(at_query, torch.ones_like(span), span)
                 t_s = torch.where(at_query, torch.zeros_like(t_s), t_s)
-            if cfg.energy_weight > 0:
+            if self.energy_active():
                 # The energy term's chunks: each observation of the part again, from `energy_draws` fresh noise
                 # draws at the query point (0, 1), appended to the part so that they share its target calls
                 # (drawn last, so that the rest of the step is the same with the term or without it).

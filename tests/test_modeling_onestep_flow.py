@@ -768,6 +768,26 @@ def test_energy_term_compares_the_one_step_map_with_the_teachers_chunks_per_obse
     assert torch.equal(valid, ~batch["action_is_pad"][6:])
 
 
+def test_energy_term_starts_at_energy_start_step(state_features):
+    batch = make_batch(batch_size=8, with_image=False)
+    off = make_policy(state_features).train()
+    late = make_policy(state_features, energy_weight=1.0, energy_start_step=1200).train()
+    randomise_heads(off)
+    late.load_state_dict(off.state_dict())
+    for policy in (off, late):
+        policy.optimizer_step.fill_(1000)
+    # Before the start the step is the default's own: same loss, no draws in the student's call.
+    sizes = []
+    hook = late.model.ditx.register_forward_pre_hook(lambda m, a: sizes.append(a[0].shape[0]))
+    (loss_off, info_off), (loss_late, info_late) = off.forward(batch), late.forward(batch)
+    assert not late.energy_active() and "loss_energy" not in info_late and sizes == [14]
+    torch.testing.assert_close(loss_late, loss_off)
+    late.optimizer_step.fill_(1200)
+    _, info_on = late.forward(batch)
+    assert late.energy_active() and "loss_energy" in info_on and sizes[-1] == 14 + 4
+    hook.remove()
+
+
 def test_episode_noise_starts_every_chunk_of_an_episode_from_the_same_noise(features):
     frame = single_frame(2)
 
