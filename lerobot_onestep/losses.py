@@ -358,19 +358,19 @@ def energy_distance(
 
         D^2 = 2 E||X - Y||^b - E||X - X'||^b - E||Y - Y'||^b       (Szekely and Rizzo's energy distance)
 
-    with b = ``power`` in (0, 2): b = 1 is the energy distance, other b its generalized form, which also
-    vanishes only for equal distributions (at b = 2 it reduces to 2 ||E X - E Y||^2, the means alone, so 2 is
-    refused). The value is homogeneous of degree b in the chunks, so its gradient is of degree b - 1: at b = 1
-    a sample's pull and push keep their size however close the two sets are, for b > 1 they fade with the
-    sets' spread.
-
-    with each expectation over the group's pairs, E||X - X'|| and E||Y - Y'|| over distinct pairs only (the
+    with each expectation over the group's pairs, E||X - X'||^b and E||Y - Y'||^b over distinct pairs only (the
     unbiased U-statistic, so a single estimate can be slightly negative). ||.|| is the RMS distance over the
     chunk's real elements, a scaled Euclidean norm, so D^2 >= 0 in expectation with equality only when the two
     distributions are the same. Unlike a paired regression onto each noise draw's teacher target, it is not
     won by sending noise the student cannot place to the majority's mode: a set that drops a mode of the
     reference pays for it through the first term, a set that blends the modes through the second. Only
     ``samples`` should carry gradient; the last term is a constant that makes the value an estimate of D^2.
+
+    Here b = ``power`` in (0, 2): b = 1 is the energy distance, other b its generalized form, which also
+    vanishes only for equal distributions (at b = 2 it reduces to 2 ||E X - E Y||^2, the means alone, so 2 is
+    refused). The value is homogeneous of degree b in the chunks, so its gradient is of degree b - 1: at b = 1
+    a sample's pull and push keep their size however close the two sets are, for b > 1 they fade with the
+    sets' spread.
 
     Args:
         samples: (G, M, H, D) chunks, M >= 2 per group.
