@@ -580,7 +580,9 @@ class OneStepFlowConfig(PreTrainedConfig):
             is_real(self.energy_power) and 0 < self.energy_power < 2,
             "a number in (0, 2) (at 2 the energy distance compares only the means)",
         )
-        check("energy_start_step", is_int(self.energy_start_step) and self.energy_start_step >= 0, "an integer >= 0")
+        check(
+            "energy_start_step", is_int(self.energy_start_step) and self.energy_start_step >= 0, "an integer >= 0"
+        )
         check("meanflow_velocity", self.meanflow_velocity in MEANFLOW_VELOCITIES, f"one of {MEANFLOW_VELOCITIES}")
         check("meanflow_loss_power", is_real(self.meanflow_loss_power) and self.meanflow_loss_power >= 0, "a number >= 0")
         check("cfm_negatives", self.cfm_negatives in CFM_NEGATIVES, f"one of {CFM_NEGATIVES}")
