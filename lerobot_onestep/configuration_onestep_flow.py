@@ -269,7 +269,7 @@ class OneStepFlowConfig(PreTrainedConfig):
             force fades with the chunks' spread (2 would compare only the means, and is refused). Ignored while
             `energy_weight` is 0. Measured at 1.5 with weight 1 (3,000 steps): no better than 1 on push-v3
             (0.75 +- 0.06 against 0.69 +- 0.10, three seeds; the default 0.96) and below it on the point mass
-            (0.77 / 0.86 against 0.92 / 0.94, two seeds); docs/benchmarks.md, "An energy-distance term on the one-step map".
+            (0.85 +- 0.07 against 0.92 +- 0.02, three seeds); docs/benchmarks.md, "An energy-distance term on the one-step map".
         energy_start_step: Optimizer step from which the energy term is added (an integer >= 0; 0, the default:
             from the first step). Before it the step is the same as without the term, and costs the same. A
             late start leaves the early learning to the rest of the objective. Measured at half the run with
