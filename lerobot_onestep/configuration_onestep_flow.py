@@ -274,8 +274,8 @@ class OneStepFlowConfig(PreTrainedConfig):
             from the first step). Before it the step is the same as without the term, and costs the same. A
             late start leaves the early learning to the rest of the objective. Measured at half the run with
             weight 1: push-v3 at 3,000 steps 0.89 +- 0.06 over three seeds (from the start 0.69, the default
-            0.96), the wall task at 10,000 steps 0.94 at route-share distance 0.08 on one seed (the default
-            1.00 at 0.25); docs/benchmarks.md, "An energy-distance term on the one-step map". Ignored while
+            0.96), the wall task at 10,000 steps 0.94 at route-share distance 0.08 and 0.98 at 0.27 on two
+            seeds (the default 1.00 at 0.25 and 0.98 at 0.27); docs/benchmarks.md, "An energy-distance term on the one-step map". Ignored while
             `energy_weight` is 0.
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
