@@ -269,14 +269,15 @@ class OneStepFlowConfig(PreTrainedConfig):
             force fades with the chunks' spread (2 would compare only the means, and is refused). Ignored while
             `energy_weight` is 0. Measured at 1.5 with weight 1 (3,000 steps): no better than 1 on push-v3
             (0.75 +- 0.06 against 0.69 +- 0.10, three seeds; the default 0.96) and below it on the point mass
-            (0.85 +- 0.07 against 0.92 +- 0.02, three seeds); docs/benchmarks.md, "An energy-distance term on the one-step map".
+            (0.85 +- 0.07 against 0.92 +- 0.02, three seeds); docs/benchmarks.md, "An energy-distance term on
+            the one-step map".
         energy_start_step: Optimizer step from which the energy term is added (an integer >= 0; 0, the default:
             from the first step). Before it the step is the same as without the term, and costs the same. A
             late start leaves the early learning to the rest of the objective. Measured at half the run with
             weight 1: push-v3 at 3,000 steps 0.89 +- 0.06 over three seeds (from the start 0.69, the default
             0.96), the wall task at 10,000 steps 0.94 at route-share distance 0.08 and 0.98 at 0.27 on two
-            seeds (the default 1.00 at 0.25 and 0.98 at 0.27); docs/benchmarks.md, "An energy-distance term on the one-step map". Ignored while
-            `energy_weight` is 0.
+            seeds (the default 1.00 at 0.25 and 0.98 at 0.27); docs/benchmarks.md, "An energy-distance term
+            on the one-step map". Ignored while `energy_weight` is 0.
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
             variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.
