@@ -12,7 +12,15 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig, LRSch
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from .errors import OneStepFlowConfigError
-from .losses import CFM_NEGATIVES, CONSISTENCY_DISTANCES, MEANFLOW_VELOCITIES, RCAF_ANCHORS, RCAF_FORMS, RCAF_TAILS
+from .losses import (
+    CFM_NEGATIVES,
+    CONSISTENCY_DISTANCES,
+    ENERGY_REFERENCES,
+    MEANFLOW_VELOCITIES,
+    RCAF_ANCHORS,
+    RCAF_FORMS,
+    RCAF_TAILS,
+)
 from .pointcloud import OBS_POINT_CLOUD, POINT_CLOUD_CHANNELS
 from .schedule import WarmupStableDecaySchedulerConfig
 
@@ -278,6 +286,14 @@ class OneStepFlowConfig(PreTrainedConfig):
             0.96), the wall task at 10,000 steps 0.94 at route-share distance 0.08 and 0.98 at 0.27 on two
             seeds (the default 1.00 at 0.25 and 0.98 at 0.27); docs/benchmarks.md, "An energy-distance term
             on the one-step map". Ignored while `energy_weight` is 0.
+        energy_reference: What the energy term compares the student's one-step chunks with: "teacher" (the
+            default), the teacher's RCAF targets for the same noise draws; or "data", the observation's own
+            demonstrated chunk, one sample of the demos' distribution for that observation. With "data" the
+            term is the energy score, a proper scoring rule: in expectation over the demos its minimum is the
+            demos' own distribution of chunks for each observation, however good or bad the teacher still is.
+            Its pull is a regression of each one-step chunk onto the demo by their RMS distance, its push keeps
+            an observation's draws from collapsing to their mean. It adds no teacher calls (the draws are
+            only in the student's call). Ignored while `energy_weight` is 0.
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
             variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.
@@ -394,6 +410,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     energy_draws: int = 2
     energy_power: float = 1.0
     energy_start_step: int = 0
+    energy_reference: str = "teacher"
     meanflow_velocity: str = "model"
     meanflow_loss_power: float = 1.0
     freq_weight: float = 0.2
@@ -584,6 +601,7 @@ class OneStepFlowConfig(PreTrainedConfig):
         check(
             "energy_start_step", is_int(self.energy_start_step) and self.energy_start_step >= 0, "an integer >= 0"
         )
+        check("energy_reference", self.energy_reference in ENERGY_REFERENCES, f"one of {ENERGY_REFERENCES}")
         check("meanflow_velocity", self.meanflow_velocity in MEANFLOW_VELOCITIES, f"one of {MEANFLOW_VELOCITIES}")
         check("meanflow_loss_power", is_real(self.meanflow_loss_power) and self.meanflow_loss_power >= 0, "a number >= 0")
         check("cfm_negatives", self.cfm_negatives in CFM_NEGATIVES, f"one of {CFM_NEGATIVES}")

@@ -348,6 +348,10 @@ def rcaf_loss(v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None, *, 
 # ========= Energy distance: the one-step map's chunks against the teacher's, per observation ============
 
 
+# What the energy term compares the student's one-step chunks with (`OneStepFlowConfig.energy_reference`).
+ENERGY_REFERENCES = ("teacher", "data")
+
+
 def energy_distance(
     samples: Tensor, reference: Tensor, valid: Tensor | None = None, *, power: float = 1.0
 ) -> Tensor:

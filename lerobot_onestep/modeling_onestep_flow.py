@@ -577,17 +577,21 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                 at_query = torch.rand(n_cons, generator=gen, device=device) < cfg.rcaf_query_fraction
                 span = torch.where(at_query, torch.ones_like(span), span)
                 t_s = torch.where(at_query, torch.zeros_like(t_s), t_s)
+            energy_teacher = False
             if self.energy_active():
                 # The energy term's chunks: each observation of the part again, from `energy_draws` fresh noise
-                # draws at the query point (0, 1), appended to the part so that they share its target calls
-                # (drawn last, so that the rest of the step is the same with the term or without it).
+                # draws at the query point (0, 1), drawn last so that the rest of the step is the same with the
+                # term or without it. Their student rows follow the part's in the batched call. Against the
+                # teacher, the draws join the part's target calls (their start x_s is x0_e, at t_s = 0).
                 n_energy = n_cons * cfg.energy_draws
                 repeat = torch.arange(n_cons, device=device).repeat_interleave(cfg.energy_draws)
                 x0_e = torch.randn((n_energy, *x1.shape[1:]), generator=gen, device=device, dtype=x1.dtype)
-                x0_c, x1_c = torch.cat([x0_c, x0_e]), torch.cat([x1_c, x1_c[repeat]])
-                teacher_cond = torch.cat([teacher_cond, teacher_cond[repeat]])
-                span = torch.cat([span, torch.ones(n_energy, device=device)])
-                t_s = torch.cat([t_s, torch.zeros(n_energy, device=device)])
+                energy_teacher = cfg.energy_reference == "teacher"
+                if energy_teacher:
+                    x0_c, x1_c = torch.cat([x0_c, x0_e]), torch.cat([x1_c, x1_c[repeat]])
+                    teacher_cond = torch.cat([teacher_cond, teacher_cond[repeat]])
+                    span = torch.cat([span, torch.ones(n_energy, device=device)])
+                    t_s = torch.cat([t_s, torch.zeros(n_energy, device=device)])
             if cfg.consistency_target == "meanflow":
                 # The jvp goes through the teacher (the EMA), not the student under stop-gradient as in
                 # MeanFlow: the target is built from the network's own derivative, and the EMA's lag keeps it
@@ -643,6 +647,10 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             cond_c = cond[cons]
             if n_energy:
                 cond_c = torch.cat([cond_c, cond_c[repeat]])
+                if not energy_teacher:
+                    x_s = torch.cat([x_s, x0_e])
+                    t_s = torch.cat([t_s, torch.zeros(n_energy, device=device)])
+                    span = torch.cat([span, torch.ones(n_energy, device=device)])
             inputs_x.append(x_s), inputs_t.append(t_s), inputs_dt.append(span), inputs_cond.append(cond_c)
 
         # 5. All student calls (t_a, t_b, t_s) as one batched DiTX call.
@@ -679,16 +687,21 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         if use_consistency:
             v_s = v_all[n_flow * (2 if cfg.use_dtfc else 1) :]
             if n_energy:
-                # One-step chunks x0 + 1 * v(x0, 0, 1) against the teacher's for the same draws, per observation.
+                # One-step chunks x0 + 1 * v(x0, 0, 1), per observation, against the teacher's for the same draws
+                # or against the observation's demonstrated chunk.
                 shape = (n_cons, cfg.energy_draws, *x1.shape[1:])
-                student_chunks = (x_s[n_cons:] + v_s[n_cons:]).reshape(shape)
-                teacher_chunks = (x_s[n_cons:] + v_target_c[n_cons:]).reshape(shape)
+                student_chunks = (x0_e + v_s[n_cons:]).reshape(shape)
+                if energy_teacher:
+                    reference = (x0_e + v_target_c[n_cons:]).reshape(shape)
+                    v_target_c = v_target_c[:n_cons]
+                else:
+                    reference = x1[cons][:, None]
                 loss_energy = losses.energy_distance(
-                    student_chunks, teacher_chunks, valid=valid[cons], power=cfg.energy_power
+                    student_chunks, reference, valid=valid[cons], power=cfg.energy_power
                 )
                 total = total + cfg.energy_weight * loss_energy
                 info["loss_energy"] = loss_energy.item()
-                v_s, v_target_c = v_s[:n_cons], v_target_c[:n_cons]
+                v_s = v_s[:n_cons]
             if cfg.consistency_target == "meanflow":
                 loss_cons = losses.meanflow_loss(v_s, v_target_c, valid=valid[cons], power=cfg.meanflow_loss_power)
             else:

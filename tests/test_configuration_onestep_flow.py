@@ -132,6 +132,7 @@ def test_delta_indices():
         ("energy_power", float("nan")),
         ("energy_start_step", -1),
         ("energy_start_step", 2.5),
+        ("energy_reference", "demos"),
         ("optimizer_lr", float("nan")),
         ("point_cloud_encoder", "pointnet"),
         ("point_cloud_num_points", 0),
@@ -167,6 +168,7 @@ def test_consistency_loss_l1_is_refused_with_meanflow():
 def test_energy_term_is_off_by_default_and_needs_the_rcaf_target():
     cfg = OneStepFlowConfig()
     assert (cfg.energy_weight, cfg.energy_draws, cfg.energy_power, cfg.energy_start_step) == (0.0, 2, 1.0, 0)
+    assert cfg.energy_reference == "teacher"
     assert OneStepFlowConfig(energy_weight=1.0, energy_draws=4).energy_draws == 4
     with pytest.raises(OneStepFlowConfigError, match="energy_weight.*consistency_target='rcaf'"):
         OneStepFlowConfig(energy_weight=1.0, consistency_target="maniflow")

@@ -768,6 +768,56 @@ def test_energy_term_compares_the_one_step_map_with_the_teachers_chunks_per_obse
     assert torch.equal(valid, ~batch["action_is_pad"][6:])
 
 
+def test_energy_term_against_the_data_scores_the_one_step_map_on_the_demonstrated_chunk(state_features, monkeypatch):
+    batch = make_batch(batch_size=8, with_image=False)
+    calls = []
+    real = losses.energy_distance
+
+    def spy(samples, reference, valid=None, *, power=1.0):
+        value = real(samples, reference, valid, power=power)
+        calls.append((samples, reference, valid, value))
+        return value
+
+    monkeypatch.setattr(losses, "energy_distance", spy)
+    runs = {}
+    for reference_kind in ("teacher", "data"):
+        policy = make_policy(state_features, energy_weight=2.0, energy_draws=3, energy_reference=reference_kind)
+        policy.train()
+        randomise_heads(policy)
+        policy.optimizer_step.fill_(1000)
+        sizes, io, teacher_rows = [], {}, []
+        policy.model.ditx.register_forward_pre_hook(lambda m, a: sizes.append(a[0].shape[0]))
+        policy.model.ditx.register_forward_hook(lambda m, a, out: io.update(x=a[0], t=a[1], dt=a[2], v=out))
+        policy.ema_model.ditx.register_forward_pre_hook(lambda m, a: teacher_rows.append(a[0].shape[0]))
+        runs[reference_kind] = (*policy.forward(batch), sizes, io, teacher_rows)
+    (_, info_t, sizes_t, _, rows_t), (loss_d, info_d, sizes_d, io, rows_d) = runs["teacher"], runs["data"]
+    samples, reference, valid, value = calls[1]
+    # The same student rows (the part's 2 + 3 draws for each of its 2 observations), but the draws stay out of
+    # the teacher's target calls: each call has the part's 2 rows only.
+    assert sizes_t == sizes_d == [6 + 6 + 2 + 6]
+    assert all(rows == 2 for rows in rows_d) and sum(rows_t) == sum(rows_d) + 6 * len(rows_t)
+    # The rest of the step is the teacher reference's own (same draws), and the term is added with its weight.
+    assert info_d["loss_rcaf"] == pytest.approx(info_t["loss_rcaf"], rel=1e-6)
+    assert info_d["loss_energy"] == pytest.approx(value.item()) and info_d["loss_energy"] != info_t["loss_energy"]
+    # The student's one-step chunks from the draws, against each observation's demonstrated chunk (one sample).
+    assert samples.shape == (2, 3, policy.config.horizon, ACTION_DIM)
+    draws = slice(14, 20)
+    assert torch.equal(io["t"][draws], torch.zeros(6)) and torch.equal(io["dt"][draws], torch.ones(6))
+    torch.testing.assert_close(samples.detach().reshape(6, *samples.shape[2:]), (io["x"] + io["v"])[draws])
+    assert torch.equal(reference, batch["action"][6:, None]) and samples.requires_grad
+    assert torch.equal(valid, ~batch["action_is_pad"][6:])
+    # The energy score of one demo: 2 E||X - y|| - E||X - X'|| (RMS distances on the real steps).
+    mask = valid[:, None, :, None].float()
+    count = valid.sum(dim=1).float() * ACTION_DIM
+
+    def rms(a, b):
+        return (((a - b) * mask[:, 0]).square().sum(dim=(-2, -1)) / count).sqrt()
+
+    pull = torch.stack([rms(samples[:, i], reference[:, 0]) for i in range(3)]).mean(dim=0)
+    push = torch.stack([rms(samples[:, i], samples[:, j]) for i in range(3) for j in range(3) if i != j]).mean(dim=0)
+    torch.testing.assert_close(value, (2 * pull - push).mean())
+
+
 def test_energy_term_starts_at_energy_start_step(state_features):
     batch = make_batch(batch_size=8, with_image=False)
     off = make_policy(state_features).train()
