@@ -293,7 +293,10 @@ class OneStepFlowConfig(PreTrainedConfig):
             demos' own distribution of chunks for each observation, however good or bad the teacher still is.
             Its pull is a regression of each one-step chunk onto the demo by their RMS distance, its push keeps
             an observation's draws from collapsing to their mean. It adds no teacher calls (the draws are
-            only in the student's call). Ignored while `energy_weight` is 0.
+            only in the student's call). Measured with weight 1 at 3,000 steps, three seeds: push-v3 0.94 +- 0.05
+            (the default 0.96 +- 0.02, against the teacher 0.69 +- 0.10), the point mass 0.67 +- 0.14 with its
+            route shares kept but more blends (the default 0.82 +- 0.04, against the teacher 0.92 +- 0.02);
+            docs/benchmarks.md, "An energy-distance term on the one-step map". Ignored while `energy_weight` is 0.
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
             variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.

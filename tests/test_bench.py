@@ -88,13 +88,16 @@ def test_objective_cost_times_further_recipes_beside_the_two_objectives():
 
 
 def test_objective_cost_of_the_energy_term_keeps_the_distillation_recipes_teacher_calls():
+    recipes = ("distill", "energy", "energy_data")
     result = run_objective_cost(
-        sizes={"tiny": TINY_MODEL}, batch_size=8, steps=1, warmup=0, verbose=False, recipes=("distill", "energy")
+        sizes={"tiny": TINY_MODEL}, batch_size=8, steps=1, warmup=0, verbose=False, recipes=recipes
     )
     entry = result["sizes"]["tiny"]
-    # Its draws join the 10 teacher calls of the distillation target, and add FLOPs for their chunks.
-    assert entry["breakdown_ms"]["energy"]["teacher_ditx_calls"] == entry["breakdown_ms"]["distill"]["teacher_ditx_calls"] == 10
-    assert entry["flop_ratio_over_plain"]["energy"] > entry["flop_ratio_over_plain"]["distill"]
+    # Its draws join the 10 teacher calls of the distillation target, and add FLOPs for their chunks; against
+    # the demonstrated chunk they add the student's rows only, so fewer FLOPs than against the teacher.
+    assert {entry["breakdown_ms"][name]["teacher_ditx_calls"] for name in recipes} == {10}
+    flops = entry["flop_ratio_over_plain"]
+    assert flops["distill"] < flops["energy_data"] < flops["energy"]
 
 
 def test_objective_cost_with_camera_runs():

@@ -55,6 +55,8 @@ RECIPES = {
     # The config's default objective with the energy term (`energy_weight`): its 2 draws per observation of
     # the consistency part join the teacher's 10 calls and the student's one call.
     "energy": {**FULL_OBJECTIVE, **DEFAULT_OBJECTIVE, "energy_weight": 1.0},
+    # The same term against the demonstrated chunk (`energy_reference="data"`): the draws add student rows only.
+    "energy_data": {**FULL_OBJECTIVE, **DEFAULT_OBJECTIVE, "energy_weight": 1.0, "energy_reference": "data"},
 }
 TARGET_RATIO = 2.0
 STATE_DIM, ACTION_DIM, IMAGE_SHAPE = 39, 4, (3, 84, 84)
