@@ -295,7 +295,9 @@ class OneStepFlowConfig(PreTrainedConfig):
             an observation's draws from collapsing to their mean. It adds no teacher calls (the draws are
             only in the student's call). Measured with weight 1 at 3,000 steps, three seeds: push-v3 0.94 +- 0.05
             (the default 0.96 +- 0.02, against the teacher 0.69 +- 0.10), the point mass 0.67 +- 0.14 with its
-            route shares kept but more blends (the default 0.82 +- 0.04, against the teacher 0.92 +- 0.02);
+            route shares kept but more blends (the default 0.82 +- 0.04, against the teacher 0.92 +- 0.02); with
+            `energy_draws=8` the point mass 0.81 +- 0.05 without the blends, and the wall task at 10,000 steps
+            0.96 at route-share distance 0.10 on one seed (the default 1.00 at 0.25, fm10 1.00 at 0.09);
             docs/benchmarks.md, "An energy-distance term on the one-step map". Ignored while `energy_weight` is 0.
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
