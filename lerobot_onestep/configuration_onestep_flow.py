@@ -258,11 +258,13 @@ class OneStepFlowConfig(PreTrainedConfig):
             `losses.energy_distance`): each observation of the consistency part is also queried at
             (t_s, dt) = (0, 1) from `energy_draws` fresh noise draws, and the energy distance between the
             student's one-step chunks and the teacher's targets for the same draws (the RCAF target, warm-up
-            included) is added to the loss with this weight. The paired regression alone lets a student that
-            cannot place the boundary between two routes in noise space give the noise it cannot resolve to the
-            majority route; the energy distance charges for the route's missing share instead. 0 (the default):
-            off. Needs `use_rcaf` and `consistency_target="rcaf"`. Each draw adds one chunk to the teacher's
-            target calls and to the student's batched call (1.63x the default's training step at 2 draws).
+            included; or the demonstrated chunk, `energy_reference`) is added to the loss with this weight. The
+            paired regression alone lets a student that cannot place the boundary between two routes in noise
+            space give the noise it cannot resolve to the majority route; the energy distance charges for the
+            route's missing share instead. 0 (the default): off. Needs `use_rcaf` and
+            `consistency_target="rcaf"`. Each draw adds one chunk to the teacher's target calls (none against
+            the demonstrated chunk) and to the student's batched call (1.63x the default's training step at
+            2 draws against the teacher).
             Measured with weight 1: at 10,000 steps the wall task 0.98 on three seeds at route-share
             distance 0.11 / 0.16 / 0.14 (the default: 1.00 / 0.98 / 0.92 at 0.25 / 0.27 / 0.18) and the
             point mass 0.95 at 0.12 on one seed (the default: 0.94 at 0.11); at 3,000 steps the point mass

@@ -345,7 +345,7 @@ def rcaf_loss(v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None, *, 
     return masked_mean(error.square() if distance == "l2" else error.abs(), valid).mean()
 
 
-# ========= Energy distance: the one-step map's chunks against the teacher's, per observation ============
+# ========= Energy distance: the one-step map's chunks against a reference set, per observation ==========
 
 
 # What the energy term compares the student's one-step chunks with (`OneStepFlowConfig.energy_reference`).
@@ -358,7 +358,8 @@ def energy_distance(
     """Energy distance between two sets of action chunks drawn for each observation (not in the paper).
 
     For each group g (one observation), ``samples[g]`` holds M chunks of one distribution (the student's
-    one-step map from M noise draws) and ``reference[g]`` N chunks of another (the teacher's), and
+    one-step map from M noise draws) and ``reference[g]`` N chunks of another (the teacher's; or, N = 1, the
+    observation's demonstrated chunk, where the value is the energy score, a proper scoring rule), and
 
         D^2 = 2 E||X - Y||^b - E||X - X'||^b - E||Y - Y'||^b       (Szekely and Rizzo's energy distance)
 

@@ -790,7 +790,7 @@ def test_energy_term_against_the_data_scores_the_one_step_map_on_the_demonstrate
         policy.model.ditx.register_forward_hook(lambda m, a, out: io.update(x=a[0], t=a[1], dt=a[2], v=out))
         policy.ema_model.ditx.register_forward_pre_hook(lambda m, a: teacher_rows.append(a[0].shape[0]))
         runs[reference_kind] = (*policy.forward(batch), sizes, io, teacher_rows)
-    (_, info_t, sizes_t, _, rows_t), (loss_d, info_d, sizes_d, io, rows_d) = runs["teacher"], runs["data"]
+    (_, info_t, sizes_t, _, rows_t), (_, info_d, sizes_d, io, rows_d) = runs["teacher"], runs["data"]
     samples, reference, valid, value = calls[1]
     # The same student rows (the part's 2 + 3 draws for each of its 2 observations), but the draws stay out of
     # the teacher's target calls: each call has the part's 2 rows only.
