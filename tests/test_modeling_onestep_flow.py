@@ -40,6 +40,28 @@ def count_calls(module: torch.nn.Module) -> list[int]:
     return calls
 
 
+def record_ditx_calls(ditx: torch.nn.Module) -> tuple[list[int], dict]:
+    """The batch size of each call of `ditx`, and the inputs x, t, dt and output v of its last call."""
+    sizes, io = [], {}
+    ditx.register_forward_pre_hook(lambda m, a: sizes.append(a[0].shape[0]))
+    ditx.register_forward_hook(lambda m, a, out: io.update(x=a[0], t=a[1], dt=a[2], v=out))
+    return sizes, io
+
+
+def spy_on_energy_distance(monkeypatch) -> list[tuple]:
+    """Each call of `losses.energy_distance`: (samples, reference, valid, value, power)."""
+    calls = []
+    real = losses.energy_distance
+
+    def spy(samples, reference, valid=None, *, power=1.0):
+        value = real(samples, reference, valid, power=power)
+        calls.append((samples, reference, valid, value, power))
+        return value
+
+    monkeypatch.setattr(losses, "energy_distance", spy)
+    return calls
+
+
 def single_frame(batch_size: int = 1, seed: int = 0) -> dict:
     g = torch.Generator().manual_seed(seed)
     return {
@@ -724,23 +746,13 @@ def test_consistency_loss_l1_regresses_the_consistency_part_with_absolute_error(
 
 def test_energy_term_compares_the_one_step_map_with_the_teachers_chunks_per_observation(state_features, monkeypatch):
     batch = make_batch(batch_size=8, with_image=False)
-    calls = []
-    real = losses.energy_distance
-
-    def spy(samples, reference, valid=None, *, power=1.0):
-        value = real(samples, reference, valid, power=power)
-        calls.append((samples, reference, valid, value, power))
-        return value
-
-    monkeypatch.setattr(losses, "energy_distance", spy)
+    calls = spy_on_energy_distance(monkeypatch)
     runs = {}
     for weight in (0.0, 2.0):
         policy = make_policy(state_features, energy_weight=weight, energy_draws=3, energy_power=1.5).train()
         randomise_heads(policy)
         policy.optimizer_step.fill_(1000)  # past the warm-up: the teacher's own target
-        sizes, io = [], {}
-        policy.model.ditx.register_forward_pre_hook(lambda m, a: sizes.append(a[0].shape[0]))
-        policy.model.ditx.register_forward_hook(lambda m, a, out: io.update(x=a[0], t=a[1], dt=a[2], v=out))
+        sizes, io = record_ditx_calls(policy.model.ditx)
         teacher = count_calls(policy.ema_model.ditx)
         runs[weight] = (*policy.forward(batch), sizes, io, teacher[0])
     (loss0, info0, sizes0, _, teacher0), (loss2, info2, sizes2, io, teacher2) = runs[0.0], runs[2.0]
@@ -770,28 +782,18 @@ def test_energy_term_compares_the_one_step_map_with_the_teachers_chunks_per_obse
 
 def test_energy_term_against_the_data_scores_the_one_step_map_on_the_demonstrated_chunk(state_features, monkeypatch):
     batch = make_batch(batch_size=8, with_image=False)
-    calls = []
-    real = losses.energy_distance
-
-    def spy(samples, reference, valid=None, *, power=1.0):
-        value = real(samples, reference, valid, power=power)
-        calls.append((samples, reference, valid, value))
-        return value
-
-    monkeypatch.setattr(losses, "energy_distance", spy)
+    calls = spy_on_energy_distance(monkeypatch)
     runs = {}
     for reference_kind in ("teacher", "data"):
         policy = make_policy(state_features, energy_weight=2.0, energy_draws=3, energy_reference=reference_kind)
         policy.train()
         randomise_heads(policy)
         policy.optimizer_step.fill_(1000)
-        sizes, io, teacher_rows = [], {}, []
-        policy.model.ditx.register_forward_pre_hook(lambda m, a: sizes.append(a[0].shape[0]))
-        policy.model.ditx.register_forward_hook(lambda m, a, out: io.update(x=a[0], t=a[1], dt=a[2], v=out))
-        policy.ema_model.ditx.register_forward_pre_hook(lambda m, a: teacher_rows.append(a[0].shape[0]))
+        sizes, io = record_ditx_calls(policy.model.ditx)
+        teacher_rows, _ = record_ditx_calls(policy.ema_model.ditx)
         runs[reference_kind] = (*policy.forward(batch), sizes, io, teacher_rows)
     (_, info_t, sizes_t, _, rows_t), (_, info_d, sizes_d, io, rows_d) = runs["teacher"], runs["data"]
-    samples, reference, valid, value = calls[1]
+    samples, reference, valid, value, _ = calls[1]
     # The same student rows (the part's 2 + 3 draws for each of its 2 observations), but the draws stay out of
     # the teacher's target calls: each call has the part's 2 rows only.
     assert sizes_t == sizes_d == [6 + 6 + 2 + 6]
