@@ -215,7 +215,24 @@ def _rcaf_description(config: OneStepFlowConfig) -> str:
         if config.consistency_warmup_steps
         else ""
     )
-    return f"{target}, {loss}{warmup}."
+    return f"{target}, {loss}{warmup}.{_energy_description(config)}"
+
+
+def _energy_description(config: OneStepFlowConfig) -> str:
+    """The energy term on the one-step map (`energy_weight`), if this checkpoint trained one, in the card's words."""
+    if not config.energy_weight > 0:
+        return ""
+    reference = (
+        "the observation's demonstrated chunk (the energy score, `energy_reference=data`)"
+        if config.energy_reference == "data"
+        else "the teacher's targets for the same noise (`energy_reference=teacher`)"
+    )
+    start = f", from optimizer step {config.energy_start_step}" if config.energy_start_step else ""
+    return (
+        f" Its one-step chunks from {config.energy_draws} noise draws per observation were also compared with "
+        f"{reference} by an energy distance (`energy_weight={config.energy_weight}`{start}, not in the paper), "
+        "so that the one-step map keeps the demonstrations' share of each route."
+    )
 
 
 def _configuration_section(config: OneStepFlowConfig) -> str:

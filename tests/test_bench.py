@@ -88,7 +88,7 @@ def test_objective_cost_times_further_recipes_beside_the_two_objectives():
 
 
 def test_objective_cost_of_the_energy_term_keeps_the_distillation_recipes_teacher_calls():
-    recipes = ("distill", "energy", "energy_data")
+    recipes = ("distill", "energy", "energy_data", "energy_data_d8")
     result = run_objective_cost(
         sizes={"tiny": TINY_MODEL}, batch_size=8, steps=1, warmup=0, verbose=False, recipes=recipes
     )
@@ -98,6 +98,8 @@ def test_objective_cost_of_the_energy_term_keeps_the_distillation_recipes_teache
     assert {entry["breakdown_ms"][name]["teacher_ditx_calls"] for name in recipes} == {10}
     flops = entry["flop_ratio_over_plain"]
     assert flops["distill"] < flops["energy_data"] < flops["energy"]
+    # 8 draws against the data: more student rows than 2, still no teacher rows.
+    assert flops["energy_data"] < flops["energy_data_d8"]
 
 
 def test_objective_cost_with_camera_runs():

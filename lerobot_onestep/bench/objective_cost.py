@@ -57,6 +57,10 @@ RECIPES = {
     "energy": {**FULL_OBJECTIVE, **DEFAULT_OBJECTIVE, "energy_weight": 1.0},
     # The same term against the demonstrated chunk (`energy_reference="data"`): the draws add student rows only.
     "energy_data": {**FULL_OBJECTIVE, **DEFAULT_OBJECTIVE, "energy_weight": 1.0, "energy_reference": "data"},
+    # The same with 8 draws (`energy_draws=8`), the form measured on every bench task: 4x the student's rows.
+    "energy_data_d8": {
+        **FULL_OBJECTIVE, **DEFAULT_OBJECTIVE, "energy_weight": 1.0, "energy_reference": "data", "energy_draws": 8
+    },
 }
 TARGET_RATIO = 2.0
 STATE_DIM, ACTION_DIM, IMAGE_SHAPE = 39, 4, (3, 84, 84)
