@@ -272,7 +272,11 @@ class OneStepFlowConfig(PreTrainedConfig):
             unimodal tasks (push-v3 0.69 against 0.96, SO-101 0.41 against 0.54, three seeds);
             docs/benchmarks.md, "An energy-distance term on the one-step map".
         energy_draws: Noise draws per observation for `energy_weight` (an integer >= 2: the term compares the
-            student's draws with each other). Default 2. Ignored while `energy_weight` is 0.
+            student's draws with each other). Default 2. Against the data (`energy_reference="data"`) use 8:
+            with 2 the point mass blends at 3,000 steps (0.67 +- 0.14 over three seeds against 0.81 +- 0.05
+            with 8). Each draw adds a chunk per observation of the consistency part to the student's call
+            (8 draws against the data: 4.58x plain flow matching's FLOPs a step at CPU size, the default
+            2.58x). Ignored while `energy_weight` is 0.
         energy_power: Exponent b on each chunk distance in the energy term, in (0, 2) (`losses.energy_distance`):
             1 (the default) is the energy distance, whose per-sample pull and push keep their size however well
             the student's chunks already match the teacher's; b > 1 is the generalized energy distance, whose
@@ -297,10 +301,13 @@ class OneStepFlowConfig(PreTrainedConfig):
             an observation's draws from collapsing to their mean. It adds no teacher calls (the draws are
             only in the student's call). Measured with weight 1 at 3,000 steps, three seeds: push-v3 0.94 +- 0.05
             (the default 0.96 +- 0.02, against the teacher 0.69 +- 0.10), the point mass 0.67 +- 0.14 with its
-            route shares kept but more blends (the default 0.82 +- 0.04, against the teacher 0.92 +- 0.02); with
-            `energy_draws=8` the point mass 0.81 +- 0.05 without the blends, and the wall task at 10,000 steps
-            0.96 at route-share distance 0.10 on one seed (the default 1.00 at 0.25, fm10 1.00 at 0.09);
-            docs/benchmarks.md, "An energy-distance term on the one-step map". Ignored while `energy_weight` is 0.
+            route shares kept but more blends (the default 0.82 +- 0.04, against the teacher 0.92 +- 0.02). With
+            `energy_draws=8`, the form for demonstrations with several routes: the wall task at 10,000 steps
+            0.96 +- 0.02 over three seeds at route-share distance 0.10 / 0.08 / 0.08 (the default 0.97 +- 0.04
+            at 0.25 / 0.27 / 0.18, fm10 1.00 at 0.09-0.15); at 3,000 steps push-v3 0.97 +- 0.01, assembly-v3
+            1.00, the point mass 0.81 +- 0.05 without the blends, but SO-101 (state) 0.43 +- 0.09 against the
+            default's 0.54 +- 0.10, which keeps it from being the default; docs/benchmarks.md, "An
+            energy-distance term on the one-step map". Ignored while `energy_weight` is 0.
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
             variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.
