@@ -57,7 +57,7 @@ RECIPES = {
     "energy": {**FULL_OBJECTIVE, **DEFAULT_OBJECTIVE, "energy_weight": 1.0},
     # The same term against the demonstrated chunk (`energy_reference="data"`): the draws add student rows only.
     "energy_data": {**FULL_OBJECTIVE, **DEFAULT_OBJECTIVE, "energy_weight": 1.0, "energy_reference": "data"},
-    # The same with 8 draws (`energy_draws=8`), the form measured on every bench task: 4x the student's rows.
+    # The same with 8 draws (`energy_draws=8`), the form measured on every bench task: four times the draws' rows.
     "energy_data_d8": {
         **FULL_OBJECTIVE, **DEFAULT_OBJECTIVE, "energy_weight": 1.0, "energy_reference": "data", "energy_draws": 8
     },
