@@ -45,6 +45,10 @@ from . import (
 PLAIN_FLOW = {"use_rcaf": False, "use_dtfc": False, "use_cfm": False}
 # "full": the paper's objective (Algorithm 4 with RCAF as written), whatever the config's defaults.
 FULL_OBJECTIVE = dict(PAPER_OBJECTIVE)
+# The config's default objective with the energy term (`energy_weight`), against the teacher (the config's
+# default reference, 2 draws) and against the demonstrated chunk (`energy_reference="data"`).
+ENERGY = {**FULL_OBJECTIVE, **DEFAULT_OBJECTIVE, "energy_weight": 1.0}
+ENERGY_DATA = {**ENERGY, "energy_reference": "data"}
 # Other recipes timed beside the full objective and plain flow matching (`--recipes`): config overrides.
 RECIPES = {
     # The full objective with MeanFlow's target: one jvp through the teacher instead of RCAF's 3 calls.
@@ -52,15 +56,13 @@ RECIPES = {
     # The distillation recipe (`DISTILL_OBJECTIVE`): 1 + 9 instantaneous teacher calls on the consistency
     # part (with absolute error, `consistency_loss=l1`, it costs the same).
     "distill": {**FULL_OBJECTIVE, **DISTILL_OBJECTIVE},
-    # The config's default objective with the energy term (`energy_weight`): its 2 draws per observation of
-    # the consistency part join the teacher's 10 calls and the student's one call.
-    "energy": {**FULL_OBJECTIVE, **DEFAULT_OBJECTIVE, "energy_weight": 1.0},
-    # The same term against the demonstrated chunk (`energy_reference="data"`): the draws add student rows only.
-    "energy_data": {**FULL_OBJECTIVE, **DEFAULT_OBJECTIVE, "energy_weight": 1.0, "energy_reference": "data"},
+    # Against the teacher: the 2 draws per observation of the consistency part join the teacher's 10 calls
+    # and the student's one call.
+    "energy": ENERGY,
+    # Against the demonstrated chunk: the draws add student rows only.
+    "energy_data": ENERGY_DATA,
     # The same with 8 draws (`energy_draws=8`), the form measured on every bench task: four times the draws' rows.
-    "energy_data_d8": {
-        **FULL_OBJECTIVE, **DEFAULT_OBJECTIVE, "energy_weight": 1.0, "energy_reference": "data", "energy_draws": 8
-    },
+    "energy_data_d8": {**ENERGY_DATA, "energy_draws": 8},
 }
 TARGET_RATIO = 2.0
 STATE_DIM, ACTION_DIM, IMAGE_SHAPE = 39, 4, (3, 84, 84)
