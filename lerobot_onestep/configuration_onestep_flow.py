@@ -307,8 +307,8 @@ class OneStepFlowConfig(PreTrainedConfig):
             at 0.25 / 0.27 / 0.18, fm10 1.00 at 0.09-0.15); at 3,000 steps push-v3 0.97 +- 0.01, assembly-v3
             1.00, the point mass 0.81 +- 0.05 without the blends (at 10,000 steps 0.95 at distance 0.06 on one
             seed, the default 0.93 +- 0.02), but SO-101 (state) 0.43 +- 0.09 against the default's 0.54 +- 0.10,
-            which keeps it from being the default; docs/benchmarks.md, "An
-            energy-distance term on the one-step map". Ignored while `energy_weight` is 0.
+            which keeps it from being the default; docs/benchmarks.md, "An energy-distance term on the
+            one-step map". Ignored while `energy_weight` is 0.
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
             variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.
