@@ -149,6 +149,13 @@ def _add_bench_parser(subparsers) -> None:
         "act matched, or curve (DiTX 2x64, 0.24M: 10,000-step learning curves on a CPU; act matched); "
         "diffusion_win* keeps its U-Net at every size; default cpu",
     )
+    s.add_argument(
+        "--device",
+        default="cpu",
+        help="torch device of every training run and of the policies during evaluation: cpu, cuda or cuda:N "
+        "(the simulators stay on the CPU; a run started on another device is trained anew under --resume); "
+        "default cpu",
+    )
     s.add_argument("--out", default="outputs/bench_success", help="output directory (default outputs/bench_success)")
 
     fig = kinds.add_parser(
@@ -219,6 +226,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from .sim.methods import resolve_method
 
         from .sim.tasks import get_task
+        from .sim.train import check_device
 
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
         try:
@@ -226,6 +234,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 resolve_method(method, args.size)
             for task in args.tasks:
                 get_task(task).env_config(obs_type=args.obs_type)
+            check_device(args.device)
         except ValueError as err:
             parser.error(str(err))
         eval_at = None
@@ -264,6 +273,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             eval_at=eval_at,
             final_only=final_only,
             seeds=seeds,
+            device=args.device,
         )
         return 0
 

@@ -278,6 +278,34 @@ def test_diagnostics_writes_a_png_and_a_summary(tmp_path):
     assert result["checks"]["all_finite"]
 
 
+def test_train_command_names_one_device_and_the_device_is_checked(monkeypatch, tmp_path):
+    from lerobot_onestep.sim.benchmark import _same_run
+    from lerobot_onestep.sim.train import check_device, lerobot_train_command
+
+    data, run = tmp_path / "data" / "push-v3", tmp_path / "train" / "fm"
+    flags = ["--policy.type=onestep_flow"]
+    for device in ("cpu", "cuda:0"):
+        command = lerobot_train_command(data, run, flags, steps=30, batch_size=8, device=device)
+        assert [c for c in command if c.startswith("--policy.device=")] == [f"--policy.device={device}"]
+    run.mkdir(parents=True)
+    command = lerobot_train_command(data, run, flags, steps=30, batch_size=8, save_freq=10)
+    run.with_name("fm.log").write_text(" ".join(command) + "\n")
+    assert _same_run(run, data, flags, 30, 8, 10) and not _same_run(run, data, flags, 30, 8, 10, device="cuda")
+
+    assert check_device("cpu") == "cpu"
+    for bad in ("gpu", "cuda:x", "CUDA", ""):
+        with pytest.raises(ValueError, match="expected 'cpu', 'cuda' or 'cuda:N'"):
+            check_device(bad)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match="CUDA is not available"):
+        check_device("cuda")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    assert check_device("cuda") == "cuda" and check_device("cuda:1") == "cuda:1"
+    with pytest.raises(ValueError, match="2 CUDA device"):
+        check_device("cuda:2")
+
+
 def test_same_run_ignores_the_data_loader_workers_only(tmp_path):
     from lerobot_onestep.sim.benchmark import _same_run
     from lerobot_onestep.sim.train import lerobot_train_command

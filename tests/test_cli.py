@@ -419,7 +419,7 @@ def test_resumed_benchmark_reuses_finished_runs_and_evaluations(monkeypatch, tmp
 
     calls = {"train": [], "eval": []}
 
-    def fake_train(data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume, seed):
+    def fake_train(data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume, seed, device):
         checkpoint = run_dir / "checkpoints" / f"{stop_at:06d}" / "pretrained_model"
         if resume and checkpoint.exists():
             return checkpoint
@@ -427,14 +427,15 @@ def test_resumed_benchmark_reuses_finished_runs_and_evaluations(monkeypatch, tmp
         (checkpoint / "config.json").write_text("{}")
         if not resume:
             command = benchmark.lerobot_train_command(
-                data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq, seed=seed
+                data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq, seed=seed,
+                device=device,
             )
             run_dir.with_name(run_dir.name + ".log").write_text(" ".join(command) + "\nstep:1K\n")
         calls["train"].append((run_dir.name, stop_at, resume))
         return checkpoint
 
     def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, episode_length, batch_size,
-                  config_overrides):
+                  config_overrides, device):
         assert config_overrides == {}  # only diffusion_win methods set a policy field at evaluation
         calls["eval"].append((task, num_inference_steps, batch_size))
         return {"task": task, "num_inference_steps": num_inference_steps, "n_episodes": episodes, "successes": 1,
@@ -469,7 +470,8 @@ def test_resumed_benchmark_reuses_finished_runs_and_evaluations(monkeypatch, tmp
     assert "trained anew; the previous run is kept at" in capsys.readouterr().out
 
 
-def write_fake_run(benchmark, data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume, seed):
+def write_fake_run(benchmark, data_root, run_dir, flags, *, steps, batch_size, save_freq, stop_at, resume, seed,
+                   device="cpu"):
     """What lerobot-train leaves for a benchmark run stopped at `stop_at`: a checkpoint every `save_freq`
     steps, `checkpoints/last` on the newest, and the log headed by the command line (for `_same_run`)."""
     checkpoint = run_dir / "checkpoints" / f"{stop_at:06d}" / "pretrained_model"
@@ -480,7 +482,8 @@ def write_fake_run(benchmark, data_root, run_dir, flags, *, steps, batch_size, s
     last.symlink_to(checkpoint.parent.name)
     if not resume:
         command = benchmark.lerobot_train_command(
-            data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq, seed=seed
+            data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq, seed=seed,
+            device=device,
         )
         run_dir.with_name(run_dir.name + ".log").write_text(" ".join(command) + "\n")
     return checkpoint
@@ -511,7 +514,7 @@ def test_learning_curve_trains_one_run_and_evaluates_each_checkpoint(monkeypatch
         return write_fake_run(benchmark, data_root, run_dir, flags, **kwargs)
 
     def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, episode_length, batch_size,
-                  config_overrides):
+                  config_overrides, device):
         step = int(checkpoint.parent.name)
         calls["eval"].append((step, num_inference_steps))
         return {"task": task, "num_inference_steps": num_inference_steps, "n_episodes": episodes,
@@ -592,6 +595,52 @@ def test_bench_success_trains_every_method_once_per_training_seed(monkeypatch, t
     assert len(rows) == 6
     with pytest.raises(ValueError, match="seeds"):
         benchmark.run_success_benchmark(["push-v3"], ["fm1"], tmp_path, **{**kwargs, "seeds": [-1]})
+
+
+def test_bench_success_trains_and_evaluates_on_the_device_it_is_given(monkeypatch, tmp_path):
+    import lerobot_onestep.sim.benchmark as benchmark
+
+    calls = {"train": [], "eval": []}
+
+    def fake_train(data_root, run_dir, flags, **kwargs):
+        calls["train"].append(kwargs["device"])
+        return write_fake_run(benchmark, data_root, run_dir, flags, **kwargs)
+
+    def fake_eval(checkpoint, task, episodes, seed_start, *, num_inference_steps, device, **_):
+        calls["eval"].append(device)
+        return fake_evaluation(task, episodes, num_inference_steps)
+
+    fake_benchmark(monkeypatch, benchmark, fake_train, fake_eval)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    kwargs = {"steps": 10, "episodes": 4, "demos": 2, "size": "bench"}
+    benchmark.run_success_benchmark(["push-v3"], ["fm10", "fm1"], tmp_path, device="cuda", **kwargs)
+    assert calls == {"train": ["cuda"], "eval": ["cuda", "cuda"]}
+    assert json.loads((tmp_path / "results.json").read_text())["device"] == "cuda"
+    assert "--policy.device=cuda" in (tmp_path / "train" / "push-v3" / "fm.log").read_text().splitlines()[0]
+
+    # Resumed on the CPU, the cuda run is another command line: trained anew, the cuda run kept aside.
+    (tmp_path / "results.json").unlink()
+    calls = {"train": [], "eval": []}
+    benchmark.run_success_benchmark(["push-v3"], ["fm1"], tmp_path, resume=True, **kwargs)
+    assert calls == {"train": ["cpu"], "eval": ["cpu"]}
+    assert any(p.name.startswith("fm.") and p.is_dir() for p in (tmp_path / "train" / "push-v3").iterdir())
+
+    # No demonstration is made for a device the machine does not have.
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(benchmark, "prepare_demos", lambda *a: pytest.fail("demos made before the device check"))
+    with pytest.raises(ValueError, match="CUDA is not available"):
+        benchmark.run_success_benchmark(["push-v3"], ["fm1"], tmp_path / "gpu", device="cuda", **kwargs)
+
+
+def test_bench_success_rejects_a_device_this_machine_lacks_before_doing_work(monkeypatch, capsys):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(SystemExit):
+        main(["bench", "success", "--methods", "fm1", "--device", "cuda", "--out", "unused"])
+    assert "CUDA is not available" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["bench", "success", "--methods", "fm1", "--device", "gpu0", "--out", "unused"])
+    assert "expected 'cpu', 'cuda' or 'cuda:N'" in capsys.readouterr().err
 
 
 def test_bench_success_rejects_bad_seeds():

@@ -23,7 +23,14 @@ from .demos import generate_demos, read_demo_info
 from .evaluate import DEFAULT_EVAL_SEED_START, evaluate_policy
 from .methods import observation_flags, resolve_method, short_run_flags
 from .report import markdown_table, write_report
-from .train import DEFAULT_TRAIN_SEED, last_checkpoint_step, lerobot_train_command, step_checkpoint, train_policy
+from .train import (
+    DEFAULT_TRAIN_SEED,
+    check_device,
+    last_checkpoint_step,
+    lerobot_train_command,
+    step_checkpoint,
+    train_policy,
+)
 
 
 def prepare_demos(
@@ -50,15 +57,17 @@ def prepare_demos(
 def _same_run(
     run_dir: Path, data_root: Path, flags: Sequence[str], steps: int, batch_size: int, save_freq: int,
     seed: int = DEFAULT_TRAIN_SEED,
+    device: str = "cpu",
 ) -> bool:
     """Whether the lerobot-train run at `run_dir` (finished or not) was started with exactly the command
     line `train_policy` would use now (the first line of its log), the number of data loader workers
-    aside: it does not change what is trained (`train_policy` picks it from the dataset)."""
+    aside: it does not change what is trained (`train_policy` picks it from the dataset). The device is
+    part of the command: a run started on another device is not continued here."""
     log = run_dir.with_name(run_dir.name + ".log")
     if not run_dir.exists() or not log.exists():
         return False
     command = lerobot_train_command(
-        data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq, seed=seed
+        data_root, run_dir, flags, steps=steps, batch_size=batch_size, save_freq=save_freq, seed=seed, device=device
     )
 
     # The log holds the command joined by spaces, and some flags contain spaces themselves (a
@@ -227,6 +236,7 @@ def run_success_benchmark(
     eval_at: Sequence[int] | None = None,
     final_only: Sequence[str] = (),
     seeds: Sequence[int] = (DEFAULT_TRAIN_SEED,),
+    device: str = "cpu",
 ) -> list[dict[str, Any]]:
     """Train every method on the same demonstrations and steps, evaluate each on the same seeds.
 
@@ -258,9 +268,13 @@ def run_success_benchmark(
     the run of a seed other than DEFAULT_TRAIN_SEED lives in `<run>-seed<S>` (the default seed's keeps the
     plain name, so results written before seeds existed resume). `eval_batch_size` episodes
     run side by side (a vector env, one batched policy call per step): the rates are those of batch 1,
-    the chunk latencies are of a batch (the latency benchmark measures batch 1).
+    the chunk latencies are of a batch (the latency benchmark measures batch 1). `device` ("cpu", "cuda" or
+    "cuda:N") is where every run trains and every evaluation runs its policy (the simulators stay on the
+    CPU); it is checked before any demonstration is made, and a run started on another device is trained
+    anew (`_same_run`).
     """
     out = Path(out)
+    device = check_device(device)
     torch.set_num_threads(eval_threads)
     resolved = [resolve_method(m, size) for m in methods]
     eval_steps = sorted(set(eval_at)) if eval_at else [steps]
@@ -295,6 +309,7 @@ def run_success_benchmark(
         "seed_start": seed_start,
         "eval_batch_size": eval_batch_size,
         "seeds": seeds,
+        "device": device,
         "train_s": {},
     }
     for task in tasks:
@@ -323,7 +338,7 @@ def run_success_benchmark(
                 # A run stopped before its first checkpoint has nothing to continue from: it starts afresh.
                 continuing = (
                     resume
-                    and _same_run(run_dir, data_root, flags, steps, batch_size, save_freq, seed)
+                    and _same_run(run_dir, data_root, flags, steps, batch_size, save_freq, seed, device)
                     and last_checkpoint_step(run_dir) is not None
                 )
                 runs[(run, seed)] = {
@@ -352,7 +367,7 @@ def run_success_benchmark(
                     print(f"[{task}] training the teacher {teacher['dir'].name} to step {steps} ...", flush=True)
                     train_policy(
                         data_root, teacher["dir"], teacher["flags"], steps=steps, batch_size=batch_size,
-                        save_freq=save_freq, stop_at=steps, resume=teacher["continuing"], seed=seed,
+                        save_freq=save_freq, stop_at=steps, resume=teacher["continuing"], seed=seed, device=device,
                     )
                     teacher["continuing"] = True
                 if not spec["continuing"]:
@@ -361,7 +376,7 @@ def run_success_benchmark(
                 t = time.perf_counter()
                 checkpoint = train_policy(
                     data_root, spec["dir"], spec["flags"], steps=steps, batch_size=batch_size,
-                    save_freq=save_freq, stop_at=step, resume=spec["continuing"], seed=seed,
+                    save_freq=save_freq, stop_at=step, resume=spec["continuing"], seed=seed, device=device,
                 )
                 key = f"{task}/{spec['dir'].name}"
                 meta["train_s"][key] = meta["train_s"].get(key, 0.0) + time.perf_counter() - t
@@ -376,6 +391,7 @@ def run_success_benchmark(
                         episode_length=episode_length,
                         batch_size=eval_batch_size,
                         config_overrides=dict(method.eval_config),
+                        device=device,
                     )
                     rows.append({
                         "method": method.name, "step": step, "seed": seed, "train_flags": list(spec["flags"]), **result

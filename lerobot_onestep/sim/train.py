@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -39,8 +40,10 @@ def lerobot_train_command(
     num_workers: int = 1,
     log_freq: int | None = None,
     save_freq: int | None = None,
+    device: str = "cpu",
 ) -> list[str]:
-    """The lerobot-train command line that trains `policy_flags` (which include `--policy.type`) offline.
+    """The lerobot-train command line that trains `policy_flags` (which include `--policy.type`) offline,
+    on the torch `device` (`--policy.device`; `check_device` says whether this machine has it).
 
     A checkpoint is saved every `save_freq` steps (default: only at the end, after `steps`)."""
     dataset_root = Path(dataset_root)
@@ -56,9 +59,28 @@ def lerobot_train_command(
         f"--log_freq={log_freq or max(1, min(200, steps // 10))}",
         f"--seed={seed}",
         f"--num_workers={num_workers}",
-        "--policy.device=cpu",
+        f"--policy.device={device}",
         "--wandb.enable=false",
     ]
+
+
+def check_device(device: str) -> str:
+    """`device` if it names a torch device this machine can train on ("cpu", "cuda" or "cuda:N" with CUDA
+    available and N below its device count); otherwise a ValueError that says which part is wrong."""
+    import torch
+
+    if device == "cpu":
+        return device
+    match = re.fullmatch(r"cuda(?::(\d+))?", device)
+    if match is None:
+        raise ValueError(f"device={device!r} is invalid: expected 'cpu', 'cuda' or 'cuda:N'.")
+    if not torch.cuda.is_available():
+        raise ValueError(f"device={device!r} was asked for, but CUDA is not available on this machine "
+                         "(torch.cuda.is_available() is False); use device='cpu'.")
+    index = int(match.group(1) or 0)
+    if index >= torch.cuda.device_count():
+        raise ValueError(f"device={device!r} is invalid: this machine has {torch.cuda.device_count()} CUDA device(s).")
+    return device
 
 
 def lerobot_resume_command(output_dir: str | Path, num_workers: int | None = None) -> list[str]:
@@ -101,6 +123,7 @@ def train_policy(
     save_freq: int | None = None,
     stop_at: int | None = None,
     resume: bool = False,
+    device: str = "cpu",
 ) -> Path:
     """Run lerobot-train and return the `pretrained_model` directory of its checkpoint at `stop_at`.
 
@@ -113,6 +136,8 @@ def train_policy(
     of that step is complete: a learning curve evaluates it, then calls again with `resume` to go on.
     With `resume`, a run at `output_dir` continues from its last checkpoint (`lerobot-train
     --resume=true`), and a run that already has the checkpoint of `stop_at` is not trained at all.
+    `device` is the torch device a new run trains on (`--policy.device`, default "cpu"); a resumed run
+    continues on the device its saved config names.
 
     `num_workers` defaults to 0 for a dataset without cameras, whose items the tabular cache serves in
     the training process (`lerobot_onestep.tabular_cache`: 0.14 ms an item instead of LeRobot's 5 ms,
@@ -146,7 +171,7 @@ def train_policy(
     else:
         command = lerobot_train_command(
             dataset_root, output_dir, policy_flags, steps=steps, batch_size=batch_size, seed=seed,
-            num_workers=num_workers, save_freq=save_freq, log_freq=log_freq,
+            num_workers=num_workers, save_freq=save_freq, log_freq=log_freq, device=device,
         )
     output_dir.parent.mkdir(parents=True, exist_ok=True)
     env = {
