@@ -34,7 +34,7 @@ SCHEDULER_TYPES = ("cosine", "wsd")
 # its meaning whatever the defaults. As lerobot-train flags: `--policy.rcaf_anchor=data
 # --policy.rcaf_form=residual --policy.rcaf_tail=span --policy.recursive_steps=2
 # --policy.rcaf_query_fraction=0 --policy.consistency_loss=l2 --policy.consistency_warmup_steps=0
-# --policy.scheduler_type=cosine`.
+# --policy.energy_weight=0 --policy.scheduler_type=cosine`.
 PAPER_OBJECTIVE = {
     "rcaf_anchor": "data",
     "rcaf_form": "residual",
@@ -43,6 +43,7 @@ PAPER_OBJECTIVE = {
     "rcaf_query_fraction": 0.0,
     "consistency_loss": "l2",
     "consistency_warmup_steps": 0,
+    "energy_weight": 0.0,
     "scheduler_type": "cosine",
 }
 # The departures from the paper's RCAF target that the benchmark names (docs/method.md, "Where we depart from
@@ -58,18 +59,27 @@ FLOWMAP_OBJECTIVE = {
     "rcaf_query_fraction": 0.25,
     "consistency_loss": "l2",
     "consistency_warmup_steps": 0,
+    "energy_weight": 0.0,
 }
 # The distillation recipe: the flow-map recipe with an instantaneous 9-step tail, so that the one-step target
 # is 10 Euler steps of the flow part's own velocity field (what fm10 samples).
 DISTILL_OBJECTIVE = {**FLOWMAP_OBJECTIVE, "rcaf_tail": "instantaneous", "recursive_steps": 9}
-# The config's default objective (not the paper's): the distillation recipe regressed with absolute error, its
-# target warmed up from the sample's x1 - x0 over the first 500 optimizer steps. Measured against the paper's
-# objective on the same demos, steps and seeds (bench size, 3,000 steps, three training seeds; docs/benchmarks.md,
-# "The default objective against the paper's"): level on push-v3 (0.96 against 0.97) and assembly-v3 (0.99 against
-# 1.00), ahead on SO-101 (0.54 against 0.39) and on the two multimodal tasks (the point mass 0.82 against 0.69 with
-# the demonstrations' routes kept, the wall task 0.91 against 0.79). `OneStepFlowConfig()` has these values;
-# `PAPER_OBJECTIVE` (or `paper_preset()`, the bench's `onestep_flow_paper`) restores the paper's.
-DEFAULT_OBJECTIVE = {**DISTILL_OBJECTIVE, "consistency_loss": "l1", "consistency_warmup_steps": 500}
+# The distillation recipe regressed with absolute error, its target warmed up from the sample's x1 - x0 over the
+# first 500 optimizer steps: the config's default objective from 2026-12-17 to 2026-12-23, measured against the
+# paper's objective on the same demos, steps and seeds (bench size, 3,000 steps, three training seeds;
+# docs/benchmarks.md, "The default objective against the paper's"): level on push-v3 (0.96 against 0.97) and
+# assembly-v3 (0.99 against 1.00), ahead on SO-101 (0.54 against 0.39) and on the two multimodal tasks (the point
+# mass 0.82 against 0.69, the wall task 0.91 against 0.79). The bench's `onestep_flow_distill_w500_l1`.
+DISTILL_L1_OBJECTIVE = {**DISTILL_OBJECTIVE, "consistency_loss": "l1", "consistency_warmup_steps": 500}
+# The config's default objective (not the paper's): `DISTILL_L1_OBJECTIVE` plus the energy score of the student's
+# one-step chunks from 8 noise draws per observation against the observation's demonstrated chunk, at weight 1
+# (`energy_weight`, `energy_reference="data"`, `energy_draws`). Measured against `DISTILL_L1_OBJECTIVE` on the same
+# demos, steps and seeds (docs/benchmarks.md, "The default objective since 2026-12-23"): the wall task's routes at
+# 10,000 steps (route-share distance 0.08-0.10 on three seeds against 0.18-0.27, success 0.96 against 0.97), the
+# unimodal Meta-World tasks level at 3,000 steps, SO-101 level at 10,000 steps on the seed measured.
+# `OneStepFlowConfig()` has these values; `PAPER_OBJECTIVE` (or `paper_preset()`, the bench's
+# `onestep_flow_paper`) restores the paper's.
+DEFAULT_OBJECTIVE = {**DISTILL_L1_OBJECTIVE, "energy_weight": 1.0, "energy_reference": "data", "energy_draws": 8}
 # MeanFlow's average-velocity target (`losses.meanflow_target`, not in the paper) with the EMA teacher's
 # instantaneous velocity, MeanFlow's adaptive loss weight and the flow-map recipe's query coverage.
 MEANFLOW_OBJECTIVE = {
@@ -79,6 +89,7 @@ MEANFLOW_OBJECTIVE = {
     "meanflow_velocity": "model",
     "meanflow_loss_power": 1.0,
     "rcaf_query_fraction": 0.25,
+    "energy_weight": 0.0,
 }
 
 
@@ -421,11 +432,11 @@ class OneStepFlowConfig(PreTrainedConfig):
     teacher_path: str | None = None
     teacher_freeze_step: int = 0
     consistency_loss: str = DEFAULT_OBJECTIVE["consistency_loss"]
-    energy_weight: float = 0.0
-    energy_draws: int = 2
+    energy_weight: float = DEFAULT_OBJECTIVE["energy_weight"]
+    energy_draws: int = DEFAULT_OBJECTIVE["energy_draws"]
     energy_power: float = 1.0
     energy_start_step: int = 0
-    energy_reference: str = "teacher"
+    energy_reference: str = DEFAULT_OBJECTIVE["energy_reference"]
     meanflow_velocity: str = "model"
     meanflow_loss_power: float = 1.0
     freq_weight: float = 0.2
@@ -599,14 +610,7 @@ class OneStepFlowConfig(PreTrainedConfig):
             f"one of {CONSISTENCY_DISTANCES}, and 'l2' with consistency_target='meanflow' (MeanFlow weights its own "
             "squared error; the default is 'l1', so set --policy.consistency_loss=l2 with it)",
         )
-        check(
-            "energy_weight",
-            is_real(self.energy_weight)
-            and self.energy_weight >= 0
-            and (self.energy_weight == 0 or (self.use_rcaf and self.consistency_target == "rcaf")),
-            "a number >= 0, and 0 unless use_rcaf=True and consistency_target='rcaf' (the term compares the "
-            "one-step map with the RCAF target)",
-        )
+        check("energy_weight", is_real(self.energy_weight) and self.energy_weight >= 0, "a number >= 0")
         check("energy_draws", is_int(self.energy_draws) and self.energy_draws >= 2, "an integer >= 2")
         check(
             "energy_power",
@@ -675,6 +679,13 @@ class OneStepFlowConfig(PreTrainedConfig):
         """Whether at optimizer step `step` a `teacher_freeze_step` run has frozen its EMA into the teacher
         (step >= K > 0); False when the field is off."""
         return self.teacher_freeze_step > 0 and step >= self.teacher_freeze_step
+
+    @property
+    def uses_energy(self) -> bool:
+        """Whether training adds the energy term (`energy_weight`): a weight > 0 on the RCAF consistency part
+        (`use_rcaf` and `consistency_target="rcaf"`). Plain flow matching (`use_rcaf=False`), ManiFlow's and
+        MeanFlow's targets train without it whatever the weight."""
+        return self.energy_weight > 0 and self.use_rcaf and self.consistency_target == "rcaf"
 
     def span_queries(self) -> list[str]:
         """The settings under which the consistency target queries its teacher at spans dt > 0, which a teacher

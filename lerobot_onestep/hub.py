@@ -220,7 +220,7 @@ def _rcaf_description(config: OneStepFlowConfig) -> str:
 
 def _energy_description(config: OneStepFlowConfig) -> str:
     """The energy term on the one-step map (`energy_weight`), if this checkpoint trained one, in the card's words."""
-    if not config.energy_weight > 0:
+    if not config.uses_energy:
         return ""
     reference = (
         "the observation's demonstrated chunk (the energy score, `energy_reference=data`)"
@@ -243,7 +243,7 @@ def _configuration_section(config: OneStepFlowConfig) -> str:
         ("consistency_target", ""), ("flow_batch_ratio", "r_flow"), ("dt_min", ""), ("anchor_ratio", "rho"),
         ("recursive_steps", "N"), ("rcaf_anchor", ""), ("rcaf_form", ""), ("rcaf_tail", ""),
         ("rcaf_query_fraction", ""), ("consistency_loss", ""), ("consistency_warmup_steps", ""),
-        ("teacher_freeze_step", ""),
+        ("teacher_freeze_step", ""), ("energy_weight", ""), ("energy_reference", ""), ("energy_draws", ""),
         ("residual_clamp", "gamma"), ("freq_weight", "lambda_freq"),
         ("freq_warmup_steps", "E_warmup"), ("focal_alpha", "alpha"), ("mask_sigma", "sigma"),
         ("cfm_margin", "m"), ("cfm_weight", "lambda_CFM"), ("ema_decay", "beta"),

@@ -260,10 +260,10 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         return min(1.0, max(0, steps) / self.config.consistency_warmup_steps)
 
     def energy_active(self) -> bool:
-        """Whether this step adds the energy term: `energy_weight` > 0 and the optimizer step has reached
-        `energy_start_step`."""
+        """Whether this step adds the energy term: the config trains it (`OneStepFlowConfig.uses_energy`) and
+        the optimizer step has reached `energy_start_step`."""
         cfg = self.config
-        return cfg.energy_weight > 0 and int(self.optimizer_step.item()) >= cfg.energy_start_step
+        return cfg.uses_energy and int(self.optimizer_step.item()) >= cfg.energy_start_step
 
     def curriculum_alpha(self) -> float:
         """DTFC curriculum alpha_curr = min(1, step / freq_warmup_steps) in optimizer steps."""

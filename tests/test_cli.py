@@ -695,9 +695,10 @@ def test_two_stage_method_trains_its_fm_teacher_first_and_points_the_student_at_
         ("onestep_flow_distill", "DISTILL_OBJECTIVE"),
         ("onestep_flow_meanflow", "MEANFLOW_OBJECTIVE"),
         ("onestep_flow_2stage", "DISTILL_OBJECTIVE"),
-        # The candidate measured before it became the default names the default's fields and values.
-        ("onestep_flow_distill_w500_l1", "DEFAULT_OBJECTIVE"),
-        ("onestep_flow_2stage_w500_l1", "DEFAULT_OBJECTIVE"),
+        # The default of 2026-12-17 to 2026-12-23 (the default's objective less its energy term).
+        ("onestep_flow_distill_w500_l1", "DISTILL_L1_OBJECTIVE"),
+        ("onestep_flow_2stage_w500_l1", "DISTILL_L1_OBJECTIVE"),
+        ("onestep_flow_freeze50", "DISTILL_L1_OBJECTIVE"),
     ],
 )
 def test_named_recipe_methods_train_exactly_the_config_modules_recipe(method, recipe):

@@ -10,7 +10,13 @@ import pytest
 from lerobot.configs import PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_onestep import OneStepFlowConfig
-from lerobot_onestep.configuration_onestep_flow import DEFAULT_OBJECTIVE, DISTILL_OBJECTIVE, PAPER_OBJECTIVE
+from lerobot_onestep.configuration_onestep_flow import (
+    DEFAULT_OBJECTIVE,
+    DISTILL_L1_OBJECTIVE,
+    DISTILL_OBJECTIVE,
+    MEANFLOW_OBJECTIVE,
+    PAPER_OBJECTIVE,
+)
 from lerobot_onestep.errors import OneStepFlowConfigError
 
 
@@ -68,7 +74,10 @@ def test_paper_preset_is_the_papers_objective_and_schedule():
     # and nowhere else; overrides still apply.
     default = OneStepFlowConfig()
     departures = {f for f in PAPER_OBJECTIVE if getattr(default, f) != getattr(paper, f)}
-    assert departures == {"scheduler_type", *DEFAULT_OBJECTIVE}
+    assert departures == {"scheduler_type", *(f for f in DEFAULT_OBJECTIVE if f in PAPER_OBJECTIVE)}
+    # The default's other fields shape the energy term only, which the paper's recipe leaves off.
+    assert set(DEFAULT_OBJECTIVE) - set(PAPER_OBJECTIVE) == {"energy_reference", "energy_draws"}
+    assert paper.energy_weight == 0 and not paper.uses_energy
     assert OneStepFlowConfig.paper_preset(n_layers=2).n_layers == 2
 
 
@@ -165,22 +174,30 @@ def test_consistency_loss_l1_is_refused_with_meanflow():
     assert OneStepFlowConfig(consistency_target="meanflow", consistency_loss="l2").consistency_loss == "l2"
 
 
-def test_energy_term_is_off_by_default_and_needs_the_rcaf_target():
+def test_energy_term_is_on_by_default_against_the_data_and_trains_with_the_rcaf_target_only():
     cfg = OneStepFlowConfig()
-    assert (cfg.energy_weight, cfg.energy_draws, cfg.energy_power, cfg.energy_start_step) == (0.0, 2, 1.0, 0)
-    assert cfg.energy_reference == "teacher"
-    assert OneStepFlowConfig(energy_weight=1.0, energy_draws=4).energy_draws == 4
-    with pytest.raises(OneStepFlowConfigError, match="energy_weight.*consistency_target='rcaf'"):
-        OneStepFlowConfig(energy_weight=1.0, consistency_target="maniflow")
-    with pytest.raises(OneStepFlowConfigError, match="energy_weight.*use_rcaf=True"):
-        OneStepFlowConfig(energy_weight=1.0, use_rcaf=False, use_dtfc=False, use_cfm=False)
+    assert (cfg.energy_weight, cfg.energy_draws, cfg.energy_power, cfg.energy_start_step) == (1.0, 8, 1.0, 0)
+    assert cfg.energy_reference == "data" and cfg.uses_energy
+    assert OneStepFlowConfig(energy_draws=4).energy_draws == 4
+    assert not OneStepFlowConfig(energy_weight=0.0).uses_energy
+    # Plain flow matching and the other consistency targets train without it, whatever the weight, and are
+    # not refused for the default's weight.
+    assert not OneStepFlowConfig(consistency_target="maniflow").uses_energy
+    assert not OneStepFlowConfig(use_rcaf=False, use_dtfc=False, use_cfm=False).uses_energy
+    assert not OneStepFlowConfig(energy_weight=2.0, consistency_target="meanflow", consistency_loss="l2").uses_energy
+    # Every named recipe but the default's keeps it off.
+    for recipe in (PAPER_OBJECTIVE, DISTILL_OBJECTIVE, DISTILL_L1_OBJECTIVE, MEANFLOW_OBJECTIVE):
+        assert not OneStepFlowConfig(**recipe).uses_energy
 
 
-def test_default_objective_is_the_distillation_recipe_with_absolute_error_and_a_warm_up():
+def test_default_objective_is_the_distillation_recipe_with_absolute_error_a_warm_up_and_the_energy_score():
     cfg = OneStepFlowConfig()
     assert {f: getattr(cfg, f) for f in DEFAULT_OBJECTIVE} == DEFAULT_OBJECTIVE
-    assert {f: v for f, v in DEFAULT_OBJECTIVE.items() if DISTILL_OBJECTIVE.get(f) != v} == {
+    assert {f: v for f, v in DISTILL_L1_OBJECTIVE.items() if DISTILL_OBJECTIVE.get(f) != v} == {
         "consistency_loss": "l1", "consistency_warmup_steps": 500
+    }
+    assert {f: v for f, v in DEFAULT_OBJECTIVE.items() if DISTILL_L1_OBJECTIVE.get(f) != v} == {
+        "energy_weight": 1.0, "energy_reference": "data", "energy_draws": 8
     }
     assert (cfg.rcaf_anchor, cfg.rcaf_form, cfg.rcaf_tail, cfg.recursive_steps) == ("model", "direct", "instantaneous", 9)
     assert cfg.rcaf_query_fraction == 0.25 and cfg.teacher_path is None and cfg.consistency_target == "rcaf"

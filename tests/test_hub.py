@@ -259,10 +259,15 @@ def test_card_describes_the_consistency_target_and_loss_the_checkpoint_was_train
     assert "default form" in default and "distillation form" in default and "absolute error" in default
     assert "over the first 500 optimizer steps" in default
     # The energy term, where a checkpoint trained one: its reference, draws, weight and start.
-    assert "energy distance" not in default and "energy distance" not in paper
-    data = _method_part(small_config(energy_weight=1.0, energy_reference="data", energy_draws=8))
-    assert "8 noise draws" in data and "`energy_reference=data`" in data and "`energy_weight=1.0`" in data
-    teacher = _method_part(small_config(energy_weight=0.5, energy_start_step=1500))
+    # The default trains it against the demonstrated chunk; the paper's recipe and plain flow matching do not.
+    assert "8 noise draws" in default and "`energy_reference=data`" in default and "`energy_weight=1.0`" in default
+    assert "energy distance" not in paper
+    assert "energy distance" not in _method_part(small_config(energy_weight=0.0))
+    assert "energy distance" not in _method_part(small_config(use_rcaf=False, use_dtfc=False, use_cfm=False))
+    card = hub.make_model_card(small_config(), "user/data").text
+    assert "| `energy_weight` | 1.0 |" in card and "| `energy_reference` | data |" in card
+    assert "| `energy_draws` | 8 |" in card
+    teacher = _method_part(small_config(energy_weight=0.5, energy_draws=2, energy_reference="teacher", energy_start_step=1500))
     assert "2 noise draws" in teacher and "the teacher's targets" in teacher and "from optimizer step 1500" in teacher
     assert "as the paper writes it" in paper and "warmed up" not in paper and "default form" not in paper
     # The configuration table names the recipe's fields with their values.

@@ -298,7 +298,7 @@ def test_all_switches_off_is_plain_flow_matching(features):
 def test_objective_sums_the_three_losses(features, monkeypatch):
     policy = make_policy(features, freq_warmup_steps=0).train()
     parts = {}
-    for name in ("cfm_loss", "dtfc_loss", "rcaf_loss"):
+    for name in ("cfm_loss", "dtfc_loss", "rcaf_loss", "energy_distance"):
         original = getattr(losses, name)
 
         def wrapped(*args, _original=original, _name=name, **kwargs):
@@ -309,6 +309,8 @@ def test_objective_sums_the_three_losses(features, monkeypatch):
     loss, _ = policy.forward(make_batch())
     cfg = policy.config
     expected = parts["rcaf_loss"] + parts["cfm_loss"] + cfg.freq_weight * 1.0 * parts["dtfc_loss"]
+    # The default adds the energy score of the one-step map (DEFAULT_OBJECTIVE) with its weight.
+    expected = expected + cfg.energy_weight * parts["energy_distance"]
     torch.testing.assert_close(loss, expected)
 
 
@@ -327,7 +329,13 @@ def test_batch_split_sizes(features):
     sizes = []
     policy.model.ditx.register_forward_pre_hook(lambda m, a: sizes.append(a[0].shape[0]))
     policy.forward(make_batch(batch_size=8))
-    # 6 flow samples at t_a and t_b (DTFC) + 2 consistency samples, one call
+    # 6 flow samples at t_a and t_b (DTFC) + 2 consistency samples + the energy term's 8 one-step draws for each
+    # of the 2, one call; without the term, the part's 2 only.
+    assert sizes == [6 + 6 + 2 + 2 * 8]
+    policy = make_policy(features, energy_weight=0.0).train()
+    sizes.clear()
+    policy.model.ditx.register_forward_pre_hook(lambda m, a: sizes.append(a[0].shape[0]))
+    policy.forward(make_batch(batch_size=8))
     assert sizes == [6 + 6 + 2]
 
 
@@ -749,7 +757,9 @@ def test_energy_term_compares_the_one_step_map_with_the_teachers_chunks_per_obse
     calls = spy_on_energy_distance(monkeypatch)
     runs = {}
     for weight in (0.0, 2.0):
-        policy = make_policy(state_features, energy_weight=weight, energy_draws=3, energy_power=1.5).train()
+        policy = make_policy(
+            state_features, energy_weight=weight, energy_draws=3, energy_power=1.5, energy_reference="teacher"
+        ).train()
         randomise_heads(policy)
         policy.optimizer_step.fill_(1000)  # past the warm-up: the teacher's own target
         sizes, io = record_ditx_calls(policy.model.ditx)
@@ -820,10 +830,22 @@ def test_energy_term_against_the_data_scores_the_one_step_map_on_the_demonstrate
     torch.testing.assert_close(value, (2 * pull - push).mean())
 
 
+def test_energy_term_trains_with_the_rcaf_target_only(state_features):
+    batch = make_batch(batch_size=8, with_image=False)
+    # The default's weight 1 on plain flow matching and on ManiFlow's target: no draws, no term, no error.
+    for fields in ({"use_rcaf": False, "use_dtfc": False, "use_cfm": False}, {"consistency_target": "maniflow"}):
+        policy = make_policy(state_features, **fields).train()
+        assert policy.config.energy_weight == 1.0 and not policy.energy_active()
+        _, info = policy.forward(batch)
+        assert "loss_energy" not in info
+    _, info = make_policy(state_features).train().forward(batch)
+    assert "loss_energy" in info  # the default trains it
+
+
 def test_energy_term_starts_at_energy_start_step(state_features):
     batch = make_batch(batch_size=8, with_image=False)
-    off = make_policy(state_features).train()
-    late = make_policy(state_features, energy_weight=1.0, energy_start_step=1200).train()
+    off = make_policy(state_features, energy_weight=0.0).train()
+    late = make_policy(state_features, energy_weight=1.0, energy_draws=2, energy_start_step=1200).train()
     randomise_heads(off)
     late.load_state_dict(off.state_dict())
     for policy in (off, late):

@@ -28,7 +28,7 @@ import torch
 
 from lerobot.utils.constants import ACTION
 
-from ..configuration_onestep_flow import DEFAULT_OBJECTIVE, DISTILL_OBJECTIVE, PAPER_OBJECTIVE
+from ..configuration_onestep_flow import DEFAULT_OBJECTIVE, DISTILL_L1_OBJECTIVE, DISTILL_OBJECTIVE, PAPER_OBJECTIVE
 from ..modeling_onestep_flow import OneStepFlowPolicy
 from . import (
     SizeSpec,
@@ -45,9 +45,11 @@ from . import (
 PLAIN_FLOW = {"use_rcaf": False, "use_dtfc": False, "use_cfm": False}
 # "full": the paper's objective (Algorithm 4 with RCAF as written), whatever the config's defaults.
 FULL_OBJECTIVE = dict(PAPER_OBJECTIVE)
-# The config's default objective with the energy term (`energy_weight`), against the teacher (the config's
-# default reference, 2 draws) and against the demonstrated chunk (`energy_reference="data"`).
-ENERGY = {**FULL_OBJECTIVE, **DEFAULT_OBJECTIVE, "energy_weight": 1.0}
+# The distillation recipe with absolute error and a warm-up (`DISTILL_L1_OBJECTIVE`) plus the energy term
+# (`energy_weight`) against the teacher (2 draws) and against the demonstrated chunk (`energy_reference="data"`).
+ENERGY = {
+    **FULL_OBJECTIVE, **DISTILL_L1_OBJECTIVE, "energy_weight": 1.0, "energy_reference": "teacher", "energy_draws": 2
+}
 ENERGY_DATA = {**ENERGY, "energy_reference": "data"}
 # Other recipes timed beside the full objective and plain flow matching (`--recipes`): config overrides.
 RECIPES = {
@@ -61,8 +63,9 @@ RECIPES = {
     "energy": ENERGY,
     # Against the demonstrated chunk: the draws add student rows only.
     "energy_data": ENERGY_DATA,
-    # The same with 8 draws (`energy_draws=8`), the form measured on every bench task: four times the draws' rows.
-    "energy_data_d8": {**ENERGY_DATA, "energy_draws": 8},
+    # The same with 8 draws (`energy_draws=8`): the config's default objective (`DEFAULT_OBJECTIVE`), four
+    # times the draws' rows.
+    "energy_data_d8": {**FULL_OBJECTIVE, **DEFAULT_OBJECTIVE},
 }
 TARGET_RATIO = 2.0
 STATE_DIM, ACTION_DIM, IMAGE_SHAPE = 39, 4, (3, 84, 84)

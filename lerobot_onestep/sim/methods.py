@@ -9,7 +9,13 @@ import math
 import re
 from dataclasses import dataclass, replace
 
-from ..configuration_onestep_flow import DISTILL_OBJECTIVE, FLOWMAP_OBJECTIVE, MEANFLOW_OBJECTIVE, PAPER_OBJECTIVE
+from ..configuration_onestep_flow import (
+    DISTILL_L1_OBJECTIVE,
+    DISTILL_OBJECTIVE,
+    FLOWMAP_OBJECTIVE,
+    MEANFLOW_OBJECTIVE,
+    PAPER_OBJECTIVE,
+)
 from .train import CPU_MODEL_FLAGS
 
 # Model sizes of a benchmark: onestep_flow's DiTX and a LeRobot diffusion U-Net of about the same
@@ -38,9 +44,12 @@ def policy_flags(fields: dict) -> tuple[str, ...]:
 # The named recipes of the config module, as flags, so that each row keeps its meaning whatever the defaults:
 # the paper's RCAF target, loss and cosine schedule (`PAPER_OBJECTIVE`); the flow-map and distillation
 # recipes (`FLOWMAP_OBJECTIVE`; `DISTILL_OBJECTIVE`, whose rows build its flags with their suffixes);
-# MeanFlow's target (`MEANFLOW_OBJECTIVE`). The last three train on the config's schedule.
+# MeanFlow's target (`MEANFLOW_OBJECTIVE`); the default of 2026-12-17 to 2026-12-23 without the energy term
+# (`DISTILL_L1_OBJECTIVE`), on which the freeze methods were measured. All but the first train on the config's
+# schedule.
 PAPER_RCAF_FLAGS = policy_flags(PAPER_OBJECTIVE)
 FLOWMAP_RCAF_FLAGS = policy_flags(FLOWMAP_OBJECTIVE)
+DISTILL_L1_FLAGS = policy_flags(DISTILL_L1_OBJECTIVE)
 # All three switches off: plain conditional flow matching over the whole batch (paper Eq. 3).
 PLAIN_FM_FLAGS = ("--policy.use_rcaf=false", "--policy.use_dtfc=false", "--policy.use_cfm=false")
 ABLATION_SWITCHES = {"+rcaf": "use_rcaf", "+dtfc": "use_dtfc", "+cfm": "use_cfm"}
@@ -115,8 +124,10 @@ ACTING_OPTIONS = {
     "episode": ("episode_noise", True),
 }
 METHOD_HELP = (
-    "onestep_flow (the config's defaults, 1 NFE: the distillation recipe with absolute error and a 500-step "
-    "warm-up, DEFAULT_OBJECTIVE, since 2026-12-17; the paper's objective before), onestep_flow_paper (the paper's objective and schedule, "
+    "onestep_flow (the config's defaults, 1 NFE: DEFAULT_OBJECTIVE, since 2026-12-23 the distillation recipe with "
+    "absolute error, a 500-step warm-up and the energy score of 8 one-step draws against the demonstrated chunk; "
+    "from 2026-12-17 the same without the energy term, onestep_flow_distill_w500_l1; the paper's objective "
+    "before), onestep_flow_paper (the paper's objective and schedule, "
     "whatever the defaults), "
     "onestep_flow_flowmap (model anchor, direct form, query coverage), onestep_flow_distill (the same with an "
     "instantaneous 9-step tail: distills the flow part's 10-step Euler sampler; onestep_flow_distill_qNN puts "
@@ -124,8 +135,9 @@ METHOD_HELP = (
     "NNN steps, --policy.consistency_warmup_steps; _l1 regresses it with absolute error, --policy.consistency_loss=l1), onestep_flow_2stage (two-stage "
     "distillation: the distillation recipe with the task's finished fm run, trained first for --steps steps, as "
     "its frozen teacher and initial weights; its steps count the student's only; it takes onestep_flow_distill's "
-    "_qNN / _wNNN / _l1 suffixes, e.g. onestep_flow_2stage_w500_l1 for the default's objective), onestep_flow_freezeNN (two-stage "
-    "distillation in one run: the defaults with --policy.teacher_freeze_step at NN% of --steps, flow matching before it, "
+    "_qNN / _wNNN / _l1 suffixes, e.g. onestep_flow_2stage_w500_l1 for the default's objective less the energy "
+    "term), onestep_flow_freezeNN (two-stage "
+    "distillation in one run: onestep_flow_distill_w500_l1's objective with --policy.teacher_freeze_step at NN% of --steps, flow matching before it, "
     "the frozen EMA as the teacher after it, acting with the student's weights), onestep_flow_meanflow (MeanFlow's "
     "average-velocity target, the EMA teacher's instantaneous velocity, query coverage; onestep_flow_meanflow_data "
     "with the sample's x1 - x0 instead, as MeanFlow and MP1), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
@@ -225,7 +237,7 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         percent = int(match.group(1))
         if not 0 < percent < 100:
             raise ValueError(f"Method {name!r}: the freeze point _freezeNN is a percentage of the run in (0, 100); got {percent}.")
-        run, flags, nfe, freeze_fraction = base, ONESTEP_FLAGS, 1, percent / 100
+        run, flags, nfe, freeze_fraction = base, (*ONESTEP_FLAGS, *DISTILL_L1_FLAGS), 1, percent / 100
     elif match := re.fullmatch(r"onestep_flow_meanflow(_data)?", base):
         recipe = dict(MEANFLOW_OBJECTIVE)
         if match.group(1):
