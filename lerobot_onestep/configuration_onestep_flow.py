@@ -100,14 +100,19 @@ class OneStepFlowConfig(PreTrainedConfig):
 
     Defaults are the paper's (appendix, "Detailed hyperparameters", RoboTwin column) except two measured
     departures: the learning-rate schedule, "wsd" instead of a cosine decay (see `scheduler_type`), and the
-    consistency part's target, `DEFAULT_OBJECTIVE`: the distillation recipe (`rcaf_anchor="model"`,
+    consistency part's objective, `DEFAULT_OBJECTIVE`: the distillation recipe (`rcaf_anchor="model"`,
     `rcaf_form="direct"`, `rcaf_tail="instantaneous"`, `recursive_steps=9`, `rcaf_query_fraction=0.25`: the
     one-step target is the EMA teacher's 10-step Euler sampler) regressed with absolute error
-    (`consistency_loss="l1"`) after a 500-step warm-up (`consistency_warmup_steps`), which kept push-v3 and
-    assembly-v3 level with the paper's objective and beat it on SO-101 and on multimodal demonstrations
-    (docs/benchmarks.md, "The default objective against the paper's"). `OneStepFlowConfig.paper_preset()` is
-    the paper's objective and schedule whatever the defaults (`PAPER_OBJECTIVE` its fields, as lerobot-train
-    flags in the comment above it; the bench's `onestep_flow_paper`). They describe a
+    (`consistency_loss="l1"`) after a 500-step warm-up (`consistency_warmup_steps`), plus the energy score of
+    the one-step map from 8 noise draws per observation against the demonstrated chunk (`energy_weight=1`,
+    `energy_reference="data"`, `energy_draws=8`, since 2026-12-23). Against the paper's objective it kept
+    push-v3 and assembly-v3 level and beat it on SO-101 and on multimodal demonstrations; the energy score
+    then kept the three-route wall task's route shares at 10,000 steps (docs/benchmarks.md, "The default
+    objective against the paper's" and "The default objective since 2026-12-23").
+    `OneStepFlowConfig.paper_preset()` is the paper's objective and schedule whatever the defaults
+    (`PAPER_OBJECTIVE` its fields, as lerobot-train flags in the comment above it; the bench's
+    `onestep_flow_paper`); `DISTILL_L1_OBJECTIVE` is the default of 2026-12-17 to 2026-12-23, without the
+    energy score (`--policy.energy_weight=0`). They describe a
     DiTX of about 180M parameters (plus 11M per ResNet-18) that takes tens of seconds a training step
     on a CPU at batch 64; for CPU work use the named preset `OneStepFlowConfig.cpu_preset()` or the
     flags `--policy.n_layers=4 --policy.dim_model=256 --policy.n_heads=4`.
@@ -272,54 +277,59 @@ class OneStepFlowConfig(PreTrainedConfig):
             included; or the demonstrated chunk, `energy_reference`) is added to the loss with this weight. The
             paired regression alone lets a student that cannot place the boundary between two routes in noise
             space give the noise it cannot resolve to the majority route; the energy distance charges for the
-            route's missing share instead. 0 (the default): off. Needs `use_rcaf` and
-            `consistency_target="rcaf"`. Each draw adds one chunk to the teacher's target calls (none against
-            the demonstrated chunk) and to the student's batched call (1.63x the default's training step at
-            2 draws against the teacher).
-            Measured with weight 1: at 10,000 steps the wall task 0.98 on three seeds at route-share
-            distance 0.11 / 0.16 / 0.14 (the default: 1.00 / 0.98 / 0.92 at 0.25 / 0.27 / 0.18) and the
-            point mass 0.95 at 0.12 on one seed (the default: 0.94 at 0.11); at 3,000 steps the point mass
-            0.92 against 0.82 on average over three seeds. Not the default: at 3,000 steps it costs the
-            unimodal tasks (push-v3 0.69 against 0.96, SO-101 0.41 against 0.54, three seeds);
-            docs/benchmarks.md, "An energy-distance term on the one-step map".
+            route's missing share instead. 1 (the default, `DEFAULT_OBJECTIVE`, with `energy_reference="data"`
+            and `energy_draws=8`); 0 turns it off (the default of 2026-12-17 to 2026-12-23,
+            `DISTILL_L1_OBJECTIVE`). It trains only on the RCAF consistency part (`use_rcaf` and
+            `consistency_target="rcaf"`, `uses_energy`): plain flow matching, ManiFlow's and MeanFlow's targets
+            ignore it. Each draw adds one chunk to the student's batched call (and, against the teacher, to the
+            teacher's target calls).
+            Measured against the teacher's targets (`energy_reference="teacher"`) with weight 1: at 10,000 steps
+            the wall task 0.98 on three seeds at route-share distance 0.11 / 0.16 / 0.14 (without the term:
+            1.00 / 0.98 / 0.92 at 0.25 / 0.27 / 0.18), but at 3,000 steps it costs the unimodal tasks (push-v3
+            0.69 against 0.96, SO-101 0.41 against 0.54, three seeds); against the demonstrated chunk with 8
+            draws, the default, see `energy_reference`; docs/benchmarks.md, "An energy-distance term on the
+            one-step map".
         energy_draws: Noise draws per observation for `energy_weight` (an integer >= 2: the term compares the
-            student's draws with each other). Default 2. Against the data (`energy_reference="data"`) use 8:
-            with 2 the point mass blends at 3,000 steps (0.67 +- 0.14 over three seeds against 0.81 +- 0.05
-            with 8). Each draw adds a chunk per observation of the consistency part to the student's call
-            (8 draws against the data: 4.58x plain flow matching's FLOPs a step at CPU size, the default
-            2.58x). Ignored while `energy_weight` is 0.
+            student's draws with each other). Default 8: against the data (`energy_reference="data"`) 2 draws
+            let the point mass blend at 3,000 steps (0.67 +- 0.14 over three seeds against 0.81 +- 0.05 with
+            8). Each draw adds a chunk per observation of the consistency part to the student's call (8 draws
+            against the data: 4.58x plain flow matching's FLOPs a step at CPU size, without the term 2.58x;
+            about 1.3x the wall-clock step at bench size). Ignored while the term is off (`uses_energy`).
         energy_power: Exponent b on each chunk distance in the energy term, in (0, 2) (`losses.energy_distance`):
             1 (the default) is the energy distance, whose per-sample pull and push keep their size however well
             the student's chunks already match the teacher's; b > 1 is the generalized energy distance, whose
             force fades with the chunks' spread (2 would compare only the means, and is refused). Ignored while
-            `energy_weight` is 0. Measured at 1.5 with weight 1 (3,000 steps): no better than 1 on push-v3
-            (0.75 +- 0.06 against 0.69 +- 0.10, three seeds; the default 0.96) and below it on the point mass
+            the term is off (`uses_energy`). Measured at 1.5 with weight 1 against the teacher's targets (3,000
+            steps): no better than 1 on push-v3 (0.75 +- 0.06 against 0.69 +- 0.10, three seeds; without the
+            term 0.96) and below it on the point mass
             (0.85 +- 0.07 against 0.92 +- 0.02, three seeds); docs/benchmarks.md, "An energy-distance term on
             the one-step map".
         energy_start_step: Optimizer step from which the energy term is added (an integer >= 0; 0, the default:
             from the first step). Before it the step is the same as without the term, and costs the same. A
             late start leaves the early learning to the rest of the objective. Measured at half the run with
-            weight 1: push-v3 at 3,000 steps 0.89 +- 0.06 over three seeds (from the start 0.69, the default
-            0.96), the wall task at 10,000 steps 0.94 at route-share distance 0.08 and 0.98 at 0.27 on two
-            seeds (the default 1.00 at 0.25 and 0.98 at 0.27); docs/benchmarks.md, "An energy-distance term
-            on the one-step map". Ignored while `energy_weight` is 0.
-        energy_reference: What the energy term compares the student's one-step chunks with: "teacher" (the
-            default), the teacher's RCAF targets for the same noise draws; or "data", the observation's own
-            demonstrated chunk, one sample of the demos' distribution for that observation. With "data" the
+            weight 1 against the teacher's targets: push-v3 at 3,000 steps 0.89 +- 0.06 over three seeds (from
+            the start 0.69, without the term 0.96), the wall task at 10,000 steps 0.94 at route-share distance
+            0.08 and 0.98 at 0.27 on two seeds (without the term 1.00 at 0.25 and 0.98 at 0.27);
+            docs/benchmarks.md, "An energy-distance term on the one-step map". Ignored while the term is off
+            (`uses_energy`).
+        energy_reference: What the energy term compares the student's one-step chunks with: "data" (the
+            default), the observation's own demonstrated chunk, one sample of the demos' distribution for that
+            observation; or "teacher", the teacher's RCAF targets for the same noise draws. With "data" the
             term is the energy score, a proper scoring rule: in expectation over the demos its minimum is the
             demos' own distribution of chunks for each observation, however good or bad the teacher still is.
             Its pull is a regression of each one-step chunk onto the demo by their RMS distance, its push keeps
             an observation's draws from collapsing to their mean. It adds no teacher calls (the draws are
-            only in the student's call). Measured with weight 1 at 3,000 steps, three seeds: push-v3 0.94 +- 0.05
-            (the default 0.96 +- 0.02, against the teacher 0.69 +- 0.10), the point mass 0.67 +- 0.14 with its
-            route shares kept but more blends (the default 0.82 +- 0.04, against the teacher 0.92 +- 0.02). With
-            `energy_draws=8`, the form for demonstrations with several routes: the wall task at 10,000 steps
-            0.96 +- 0.02 over three seeds at route-share distance 0.10 / 0.08 / 0.08 (the default 0.97 +- 0.04
-            at 0.25 / 0.27 / 0.18, fm10 1.00 at 0.09-0.15); at 3,000 steps push-v3 0.97 +- 0.01, assembly-v3
+            only in the student's call). Measured with weight 1 and 2 draws at 3,000 steps, three seeds: push-v3
+            0.94 +- 0.05 (without the term 0.96 +- 0.02, against the teacher 0.69 +- 0.10), the point mass 0.67
+            +- 0.14 with its route shares kept but more blends (without the term 0.82 +- 0.04, against the
+            teacher 0.92 +- 0.02). With `energy_draws=8`, the default: the wall task at 10,000 steps
+            0.96 +- 0.02 over three seeds at route-share distance 0.10 / 0.08 / 0.08 (without the term 0.97 +-
+            0.04 at 0.25 / 0.27 / 0.18, fm10 1.00 at 0.09-0.15); at 3,000 steps push-v3 0.97 +- 0.01, assembly-v3
             1.00, the point mass 0.81 +- 0.05 without the blends (at 10,000 steps 0.95 at distance 0.06 on one
-            seed, the default 0.93 +- 0.02), but SO-101 (state) 0.43 +- 0.09 against the default's 0.54 +- 0.10,
-            which keeps it from being the default; docs/benchmarks.md, "An energy-distance term on the
-            one-step map". Ignored while `energy_weight` is 0.
+            seed, without the term 0.93 +- 0.02), SO-101 (state) 0.43 +- 0.09 against 0.54 +- 0.10 without
+            the term at 3,000 steps but @@SO10K@@ against 0.54 at 10,000 on the seed measured side by side;
+            docs/benchmarks.md, "The default objective since 2026-12-23". Ignored while the term is off
+            (`uses_energy`).
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
             variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.

@@ -16,7 +16,7 @@ from huggingface_hub import ModelCard, ModelCardData
 from lerobot import __version__ as lerobot_version
 
 from . import __version__ as plugin_version
-from .configuration_onestep_flow import DEFAULT_OBJECTIVE, PAPER_OBJECTIVE, OneStepFlowConfig
+from .configuration_onestep_flow import DEFAULT_OBJECTIVE, DISTILL_L1_OBJECTIVE, PAPER_OBJECTIVE, OneStepFlowConfig
 from .pointcloud import OBS_POINT_CLOUD
 
 if TYPE_CHECKING:
@@ -128,6 +128,11 @@ def _method_section(config: OneStepFlowConfig) -> str:
         objective = "This checkpoint was trained with the full objective (RCAF + DTFC + CFM)"
         if _has_rcaf_recipe(config, DEFAULT_OBJECTIVE):
             objective += " in the plugin's default form (`DEFAULT_OBJECTIVE`, measured departures from the paper)."
+        elif _has_rcaf_recipe(config, DISTILL_L1_OBJECTIVE):
+            objective += (
+                " in the plugin's default form of 2026-12-17 to 2026-12-23 (`DISTILL_L1_OBJECTIVE`: the default "
+                "less its energy score)."
+            )
         elif _has_rcaf_recipe(config, {f: v for f, v in PAPER_OBJECTIVE.items() if f != "scheduler_type"}):
             objective += " as the paper writes it."
         else:

@@ -262,6 +262,8 @@ def test_card_describes_the_consistency_target_and_loss_the_checkpoint_was_train
     # The default trains it against the demonstrated chunk; the paper's recipe and plain flow matching do not.
     assert "8 noise draws" in default and "`energy_reference=data`" in default and "`energy_weight=1.0`" in default
     assert "energy distance" not in paper
+    earlier = _method_part(small_config(energy_weight=0.0))  # the default of 2026-12-17 to 2026-12-23
+    assert "`DISTILL_L1_OBJECTIVE`" in earlier and "default form" in earlier and "`DEFAULT_OBJECTIVE`" not in earlier
     assert "energy distance" not in _method_part(small_config(energy_weight=0.0))
     assert "energy distance" not in _method_part(small_config(use_rcaf=False, use_dtfc=False, use_cfm=False))
     card = hub.make_model_card(small_config(), "user/data").text
