@@ -327,7 +327,7 @@ class OneStepFlowConfig(PreTrainedConfig):
             0.04 at 0.25 / 0.27 / 0.18, fm10 1.00 at 0.09-0.15); at 3,000 steps push-v3 0.97 +- 0.01, assembly-v3
             1.00, the point mass 0.81 +- 0.05 without the blends (at 10,000 steps 0.95 at distance 0.06 on one
             seed, without the term 0.93 +- 0.02), SO-101 (state) 0.43 +- 0.09 against 0.54 +- 0.10 without
-            the term at 3,000 steps but @@SO10K@@ against 0.54 at 10,000 on the seed measured side by side;
+            the term at 3,000 steps but 0.60 against 0.54 at 10,000 on the one seed measured on one machine;
             docs/benchmarks.md, "The default objective since 2026-12-23". Ignored while the term is off
             (`uses_energy`).
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
