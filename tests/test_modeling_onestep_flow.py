@@ -109,6 +109,23 @@ def test_plain_flow_matching_samples_with_instantaneous_velocity(features):
     assert torch.equal(seen[0], torch.zeros(1))  # never trained with dt > 0
 
 
+def test_energy_term_leaves_acting_unchanged(features):
+    """The energy score is a training term only: with the same weights and noise, a policy trained with it and one
+    without act identically, with one network call per chunk (so the per-chunk latency is unchanged)."""
+    with_term = make_policy(features).eval()
+    without = make_policy(features, energy_weight=0.0).eval()
+    randomise_heads(with_term)
+    without.load_state_dict(with_term.state_dict())
+    calls = count_calls(with_term.ema_model.ditx)
+    frame = single_frame(2)
+    noise = torch.randn(2, with_term.config.horizon, ACTION_DIM, generator=torch.Generator().manual_seed(3))
+    assert with_term.config.uses_energy and not without.config.uses_energy
+    torch.testing.assert_close(
+        with_term.predict_action_chunk(frame, noise=noise), without.predict_action_chunk(frame, noise=noise)
+    )
+    assert calls[0] == 1
+
+
 def test_select_action_queue_calls_network_once_per_chunk(features):
     policy = make_policy(features, n_action_steps=4).eval()
     calls = count_calls(policy.ema_model.ditx)
