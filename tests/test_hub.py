@@ -264,7 +264,7 @@ def test_card_describes_the_consistency_target_and_loss_the_checkpoint_was_train
     assert "energy distance" not in paper
     earlier = _method_part(small_config(energy_weight=0.0))  # the default of 2026-12-17 to 2026-12-23
     assert "`DISTILL_L1_OBJECTIVE`" in earlier and "default form" in earlier and "`DEFAULT_OBJECTIVE`" not in earlier
-    assert "energy distance" not in _method_part(small_config(energy_weight=0.0))
+    assert "energy distance" not in earlier
     assert "energy distance" not in _method_part(small_config(use_rcaf=False, use_dtfc=False, use_cfm=False))
     card = hub.make_model_card(small_config(), "user/data").text
     assert "| `energy_weight` | 1.0 |" in card and "| `energy_reference` | data |" in card
