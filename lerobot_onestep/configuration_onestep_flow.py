@@ -46,6 +46,10 @@ PAPER_OBJECTIVE = {
     "energy_weight": 0.0,
     "scheduler_type": "cosine",
 }
+# `PAPER_OBJECTIVE` in its loss fields only, less the learning-rate schedule: what the bench's quick screen
+# (`bench.recipes`, which has no schedule) trains, and what the model card checks to call a checkpoint's
+# objective the paper's whatever schedule it trained on.
+PAPER_LOSS_OBJECTIVE = {k: v for k, v in PAPER_OBJECTIVE.items() if k != "scheduler_type"}
 # The departures from the paper's RCAF target that the benchmark names (docs/method.md, "Where we depart from
 # the paper"), in the fields of `PAPER_OBJECTIVE` less the schedule (they train on the config's): every bench
 # method, `bench.recipes` and the tests build them from here. The flow-map recipe: the anchor step along the

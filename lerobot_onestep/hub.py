@@ -16,7 +16,7 @@ from huggingface_hub import ModelCard, ModelCardData
 from lerobot import __version__ as lerobot_version
 
 from . import __version__ as plugin_version
-from .configuration_onestep_flow import DEFAULT_OBJECTIVE, DISTILL_L1_OBJECTIVE, PAPER_OBJECTIVE, OneStepFlowConfig
+from .configuration_onestep_flow import DEFAULT_OBJECTIVE, DISTILL_L1_OBJECTIVE, PAPER_LOSS_OBJECTIVE, OneStepFlowConfig
 from .pointcloud import OBS_POINT_CLOUD
 
 if TYPE_CHECKING:
@@ -133,7 +133,7 @@ def _method_section(config: OneStepFlowConfig) -> str:
                 " in the plugin's default form of 2026-12-17 to 2026-12-23 (`DISTILL_L1_OBJECTIVE`: the default "
                 "less its energy score)."
             )
-        elif _has_rcaf_recipe(config, {f: v for f, v in PAPER_OBJECTIVE.items() if f != "scheduler_type"}):
+        elif _has_rcaf_recipe(config, PAPER_LOSS_OBJECTIVE):
             objective += " as the paper writes it."
         else:
             objective += "."

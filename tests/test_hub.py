@@ -272,6 +272,8 @@ def test_card_describes_the_consistency_target_and_loss_the_checkpoint_was_train
     teacher = _method_part(small_config(energy_weight=0.5, energy_draws=2, energy_reference="teacher", energy_start_step=1500))
     assert "2 noise draws" in teacher and "the teacher's targets" in teacher and "from optimizer step 1500" in teacher
     assert "as the paper writes it" in paper and "warmed up" not in paper and "default form" not in paper
+    # The paper's objective is named by its loss fields whatever schedule trained it.
+    assert "as the paper writes it" in _method_part(small_config(**{**PAPER_OBJECTIVE, "scheduler_type": "wsd"}))
     # The configuration table names the recipe's fields with their values.
     assert "| `consistency_loss` | l1 |" in hub.make_model_card(small_config(consistency_loss="l1"), "user/data").text
     # Where the consistency target's teacher came from: the EMA, a frozen checkpoint, or the EMA frozen mid-run.

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from lerobot_onestep.bench import recipes
+from lerobot_onestep.configuration_onestep_flow import PAPER_LOSS_OBJECTIVE, PAPER_OBJECTIVE
 
 
 def test_commitment_counts_mode_chunks_and_not_their_blend() -> None:
@@ -31,3 +32,9 @@ def test_unknown_recipe_is_refused(capsys) -> None:
     with pytest.raises(SystemExit):
         recipes.main(["--recipes", "paper,bogus", "--steps", "2"])
     assert "bogus" in capsys.readouterr().err
+
+
+def test_the_screens_paper_recipe_is_the_papers_objective_less_its_schedule() -> None:
+    assert recipes.PAPER == PAPER_LOSS_OBJECTIVE
+    assert PAPER_LOSS_OBJECTIVE == {k: v for k, v in PAPER_OBJECTIVE.items() if k != "scheduler_type"}
+    assert set(PAPER_OBJECTIVE) - set(PAPER_LOSS_OBJECTIVE) == {"scheduler_type"}

@@ -26,14 +26,14 @@ from ..configuration_onestep_flow import (
     DISTILL_OBJECTIVE,
     FLOWMAP_OBJECTIVE,
     MEANFLOW_OBJECTIVE,
-    PAPER_OBJECTIVE,
+    PAPER_LOSS_OBJECTIVE,
     OneStepFlowConfig,
 )
 from ..modeling_onestep_flow import OneStepFlowPolicy
 
 # The paper's objective (the quick screen has no learning-rate schedule), which every recipe below departs
 # from by the fields it names, so that each keeps its meaning whatever the config's defaults.
-PAPER = {k: v for k, v in PAPER_OBJECTIVE.items() if k != "scheduler_type"}
+PAPER = PAPER_LOSS_OBJECTIVE
 FLOWMAP = {**PAPER, **FLOWMAP_OBJECTIVE}
 # The flow-map recipe with an instantaneous tail: distill the flow part's own 10-step Euler sampler.
 DISTILL = {**PAPER, **DISTILL_OBJECTIVE}
