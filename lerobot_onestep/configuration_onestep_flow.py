@@ -329,11 +329,11 @@ class OneStepFlowConfig(PreTrainedConfig):
             teacher 0.92 +- 0.02). With `energy_draws=8`, the default: the wall task at 10,000 steps
             0.96 +- 0.02 over three seeds at route-share distance 0.10 / 0.08 / 0.08 (without the term 0.97 +-
             0.04 at 0.25 / 0.27 / 0.18, fm10 1.00 at 0.09-0.15); at 3,000 steps push-v3 0.97 +- 0.01, assembly-v3
-            1.00, the point mass 0.81 +- 0.05 without the blends (at 10,000 steps 0.95 at distance 0.06 on one
-            seed, without the term 0.93 +- 0.02), SO-101 (state) 0.43 +- 0.09 against 0.54 +- 0.10 without
-            the term at 3,000 steps but 0.60 against 0.54 at 10,000 on the one seed measured on one machine;
-            docs/benchmarks.md, "The default objective since 2026-12-23". Ignored while the term is off
-            (`uses_energy`).
+            1.00, the point mass 0.81 +- 0.05 without the blends (at 10,000 steps 0.95 +- 0.01 at distance
+            0.02-0.06 over three seeds, without the term 0.93 +- 0.02, fm10 1.00 +- 0.01 at 0.01-0.04), SO-101
+            (state) 0.43 +- 0.09 against 0.54 +- 0.10 without the term at 3,000 steps but 0.60 against 0.54 at
+            10,000 on the one seed measured on one machine; docs/benchmarks.md, "The default objective since
+            2026-12-23". Ignored while the term is off (`uses_energy`).
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
             variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.
