@@ -332,8 +332,8 @@ class OneStepFlowConfig(PreTrainedConfig):
             1.00, the point mass 0.81 +- 0.05 without the blends (at 10,000 steps 0.95 +- 0.01 at distance
             0.02-0.06 over three seeds, without the term 0.93 +- 0.02, fm10 1.00 +- 0.01 at 0.01-0.04), SO-101
             (state) 0.43 +- 0.09 against 0.54 +- 0.10 without the term at 3,000 steps but 0.60 against 0.54 at
-            10,000 on the one seed measured on one machine; docs/benchmarks.md, "The default objective since
-            2026-12-23". Ignored while the term is off (`uses_energy`).
+            10,000 on the one seed measured with both on one machine (its seed 1001: 0.54); docs/benchmarks.md,
+            "The default objective since 2026-12-23". Ignored while the term is off (`uses_energy`).
         meanflow_velocity: Instantaneous velocity v in the MeanFlow target (and the jvp's tangent): "data",
             the sample's x1 - x0 (MeanFlow, MP1), or "model", the EMA teacher's v(x_t, t, 0), which carries no
             variance from x1. See docs/method.md, "MeanFlow". Ignored by the other targets.
