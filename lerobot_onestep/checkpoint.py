@@ -64,7 +64,28 @@ def check_config_file(path: Path) -> dict:
             f'{path} has "type": {json.dumps(policy_type)}; an onestep_flow checkpoint needs "type": '
             f'"{POLICY_TYPE}". If the file was edited, set the field back. {other}'
         )
+    check_known_fields(path, config)
     return config
+
+
+# The last commit of this repository whose OneStepFlowConfig has the fields that later left it.
+LAST_COMMIT_WITH_REMOVED_FIELDS = "12f442f"
+
+
+def check_known_fields(path: Path, config: dict) -> None:
+    """Refuse a config.json with fields `OneStepFlowConfig` no longer has (a checkpoint of an earlier version
+    of the plugin), naming them, instead of draccus's error without the file."""
+    from dataclasses import fields
+
+    from .configuration_onestep_flow import OneStepFlowConfig
+
+    unknown = sorted(set(config) - {f.name for f in fields(OneStepFlowConfig)} - {"type"})
+    if unknown:
+        raise CheckpointError(
+            f"{path} has fields that this version of onestep_flow does not have: {unknown}. It was saved by an "
+            "earlier version of the plugin, whose objective was set field by field (now one field, `objective`). "
+            f"Load it with that version (commit {LAST_COMMIT_WITH_REMOVED_FIELDS} of lerobot-onestep), or retrain."
+        )
 
 
 def training_state_files(checkpoint_dir: Path) -> list[Path]:

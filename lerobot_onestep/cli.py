@@ -1,7 +1,7 @@
 """`lerobot-onestep`: the simulated demo and benchmarks of the onestep_flow policy.
 
     lerobot-onestep demo [--out outputs/demo] [--steps N] [--episodes-train N] [--episodes-eval N] [--fast]
-    lerobot-onestep bench success --tasks push-v3 ... --methods onestep_flow,fm10,fm1 --steps N --episodes N --out DIR
+    lerobot-onestep bench success --tasks push-v3 --steps 3000 --eval-at 1000,3000 --methods onestep_flow,act
     lerobot-onestep bench latency [--quick] --json PATH
     lerobot-onestep bench figures --bench DIR [DIR ...] --out DIR
 """
@@ -13,7 +13,7 @@ import os
 import sys
 from collections.abc import Sequence
 
-# Defaults of `demo`: (full run, --fast). The full run fits in 15 minutes on 2 CPU cores.
+# Defaults of `demo`: (full run, --fast).
 DEMO_DEFAULTS = {
     "steps": (1000, 200),
     "episodes_train": (30, 10),
@@ -24,9 +24,10 @@ DEMO_DEFAULTS = {
 def _add_demo_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "demo",
-        help="reach-v3 demos -> lerobot-train onestep_flow (CPU size) -> evaluate at 1 and 10 NFE",
+        help="reach-v3 demos -> lerobot-train onestep_flow (bench size) -> evaluate at 1 and 10 NFE",
         description=(
-            "Generate scripted-expert reach-v3 demonstrations, train onestep_flow at CPU size with lerobot-train, "
+            "Generate scripted-expert reach-v3 demonstrations, train onestep_flow at the benchmark's size (DiTX 4 x "
+            "128) with lerobot-train, "
             "evaluate the checkpoint at 1 and 10 NFE on held-out seeds, and write results.json, results.md and "
             "success.png under --out."
         ),
@@ -46,7 +47,7 @@ def _add_demo_parser(subparsers) -> None:
         help="train anew even when --out holds a finished run of the same command (the old run is moved "
         "aside to train/onestep_flow.<timestamp>, never deleted)",
     )
-    p.add_argument("--batch-size", type=int, default=64, help="training batch size (default 64)")
+    p.add_argument("--batch-size", type=int, default=32, help="training batch size (default 32)")
     p.add_argument("--episode-length", type=int, default=200, help="evaluation steps before failure (default 200)")
     p.add_argument("--nfe", default="1,10", help="comma-separated NFE to evaluate at (default 1,10)")
     p.add_argument(
@@ -59,7 +60,7 @@ def _add_demo_parser(subparsers) -> None:
 
 
 def _add_bench_parser(subparsers) -> None:
-    from .sim.methods import METHOD_HELP
+    from .sim.methods import METHODS
     from .sim.tasks import TASK_HELP
 
     bench = subparsers.add_parser(
@@ -71,92 +72,38 @@ def _add_bench_parser(subparsers) -> None:
     s = kinds.add_parser(
         "success",
         help="train each method on the same demos and steps, evaluate on the same seeds",
-        description=f"Methods: {METHOD_HELP}.",
+        description="Train each method on the same scripted demos with lerobot-train and evaluate it on the same "
+        "held-out episodes. The defaults are the harness of docs/benchmarks.md.\n\nmethods:\n"
+        + "\n".join(f"  {name:<20} {text}" for name, text in METHODS.items())
+        + "\n  (append @N to evaluate at N NFE; other settings: --train-arg=--policy.<field>=<value>)"
+        + f"\n\ntasks: {TASK_HELP}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    s.add_argument("--tasks", nargs="+", default=["push-v3"], help=f"benchmark tasks: {TASK_HELP} (default push-v3)")
+    s.add_argument("--tasks", nargs="+", default=["push-v3"], metavar="TASK", help="tasks (default push-v3; below)")
+    s.add_argument("--methods", default="onestep_flow,act", metavar="LIST", help="methods (default onestep_flow,act)")
+    s.add_argument("--steps", type=int, default=3000, metavar="N", help="training steps per run (default 3000)")
+    s.add_argument("--eval-at", metavar="LIST", help="steps to evaluate at, e.g. 1000,3000 (default: --steps)")
+    s.add_argument("--seeds", default="1000", metavar="LIST", help="training seeds, e.g. 1000,1001 (default 1000)")
+    s.add_argument("--episodes", type=int, default=50, metavar="N", help="evaluation episodes (default 50)")
+    s.add_argument("--demos", type=int, default=30, metavar="N", help="demonstration episodes (default 30)")
+    s.add_argument("--batch-size", type=int, default=32, metavar="N", help="training batch size (default 32)")
     s.add_argument(
-        "--methods", default="onestep_flow,fm10,fm1", help="comma-separated methods (default onestep_flow,fm10,fm1)"
-    )
-    s.add_argument("--steps", type=int, default=1000, help="training steps per method (default 1000)")
-    s.add_argument("--episodes", type=int, default=50, help="evaluation episodes per method (default 50)")
-    s.add_argument("--demos", type=int, default=30, help="demonstration episodes per task (default 30)")
-    s.add_argument("--batch-size", type=int, default=64, help="training batch size (default 64)")
-    s.add_argument(
-        "--episode-length", type=int, help="evaluation steps before failure (default: each task's horizon)"
-    )
-    s.add_argument(
-        "--obs-type",
-        default="state",
-        choices=["state", "pixels_state", "pixels_agent_pos", "pointcloud_state"],
-        help="state, pixels_state (adds a camera: the image track), pixels_agent_pos (SO-101: front and wrist "
-        "cameras and the joint positions only, no environment state, as a real arm records) or "
-        "pointcloud_state (adds a 512-point cloud from depth cameras, Meta-World only); default state",
+        "--size", default="bench", choices=["cpu", "bench", "curve"], metavar="SIZE",
+        help="bench (DiTX 4x128, default), cpu (4x256) or curve (2x64); baselines matched",
     )
     s.add_argument(
-        "--image-size", type=int, default=84, help="camera image side with pixels_state / pixels_agent_pos (default 84)"
+        "--obs-type", default="state", choices=["state", "pixels_state", "pixels_agent_pos", "pointcloud_state"],
+        metavar="TYPE", help="state (default), pixels_state, pixels_agent_pos or pointcloud_state",
     )
-    s.add_argument(
-        "--num-points",
-        type=int,
-        default=512,
-        help="points per cloud with pointcloud_state (default 512; loading cost grows with it, see docs/benchmarks.md)",
-    )
-    s.add_argument(
-        "--resume",
-        action="store_true",
-        help="keep the evaluations in --out/results.json and continue or reuse lerobot-train runs of the same "
-        "command (the same methods' flags, --steps, --batch-size, --seeds and --eval-at); a run started with "
-        "another command is trained anew and the old one moved aside to <run>.<timestamp>, never deleted",
-    )
-    s.add_argument(
-        "--eval-at",
-        help="learning curves: comma-separated training steps at which to evaluate each run, e.g. "
-        "1000,3000,10000 (one run of --steps steps, paused at each; default: --steps only)",
-    )
-    s.add_argument(
-        "--final-only",
-        default="",
-        metavar="METHODS",
-        help="comma-separated methods (of --methods) evaluated at the last --eval-at step only, e.g. a costly "
-        "sampler sharing a run with a cheap one: --methods diffusion_win_ddim10,diffusion_win_ddpm100 "
-        "--final-only diffusion_win_ddpm100",
-    )
-    s.add_argument(
-        "--seeds",
-        default="1000",
-        help="comma-separated lerobot-train training seeds, e.g. 1000,1001,1002: every method is trained once "
-        "per seed on the same demos and evaluated on the same episodes; tables give the mean and spread "
-        "(default 1000, lerobot-train's own)",
-    )
-    s.add_argument(
-        "--eval-batch-size",
-        type=int,
-        default=1,
-        help="episodes evaluated side by side (default 1; chunk latencies are then per batch)",
-    )
-    s.add_argument(
-        "--train-arg",
-        action="append",
-        default=[],
-        metavar="FLAG",
-        help="extra lerobot-train flag for every method, repeatable, e.g. --train-arg=--policy.n_obs_steps=1",
-    )
-    s.add_argument(
-        "--size",
-        default="cpu",
-        choices=["cpu", "bench", "curve"],
-        help="model size of every method: cpu (DiTX 4x256, 6.9M) or bench (DiTX 4x128, 1.8M), diffusion_ddimN and "
-        "act matched, or curve (DiTX 2x64, 0.24M: 10,000-step learning curves on a CPU; act matched); "
-        "diffusion_win* keeps its U-Net at every size; default cpu",
-    )
-    s.add_argument(
-        "--device",
-        default="cpu",
-        help="torch device of every training run and of the policies during evaluation: cpu, cuda or cuda:N "
-        "(the simulators stay on the CPU; a run started on another device is trained anew under --resume); "
-        "default cpu",
-    )
-    s.add_argument("--out", default="outputs/bench_success", help="output directory (default outputs/bench_success)")
+    s.add_argument("--image-size", type=int, default=84, metavar="PX", help="camera image side (default 84)")
+    s.add_argument("--num-points", type=int, default=512, metavar="N", help="points per cloud (default 512)")
+    s.add_argument("--episode-length", type=int, metavar="N", help="steps before failure (default: the task's)")
+    s.add_argument("--eval-batch-size", type=int, default=10, metavar="N", help="episodes side by side (default 10)")
+    s.add_argument("--train-arg", action="append", default=[], metavar="FLAG", help="extra lerobot-train flag")
+    s.add_argument("--resume", action="store_true", help="continue the runs and evaluations of the same command")
+    s.add_argument("--final-only", default="", metavar="LIST", help="methods evaluated at the last step only")
+    s.add_argument("--device", default="cpu", metavar="DEV", help="torch device: cpu, cuda or cuda:N (default cpu)")
+    s.add_argument("--out", default="outputs/bench_success", metavar="DIR", help="output folder")
 
     fig = kinds.add_parser(
         "figures",

@@ -11,12 +11,31 @@ from __future__ import annotations
 import torch
 import torchvision
 from torch import Tensor, nn
-from torchvision.transforms import CenterCrop, RandomCrop
 
 from lerobot.configs.types import FeatureType
 
 from .configuration_onestep_flow import OneStepFlowConfig
 from .pointcloud import OBS_POINT_CLOUD
+
+
+def crop_images(
+    images: Tensor, crop_shape: tuple[int, int], *, random: bool, generator: torch.Generator | None = None
+) -> Tensor:
+    """Crop (B, T, 3, H, W) images to (B, T, 3, h, w): at one random offset per sample (shared by its T steps)
+    with `random`, as training augments; at the centre otherwise, as the policy acts."""
+    h, w = crop_shape
+    height, width = images.shape[-2:]
+    if h > height or w > width:
+        raise ValueError(f"crop_shape={crop_shape} does not fit images of shape {tuple(images.shape[-3:])}.")
+    if not random:
+        top, left = (height - h) // 2, (width - w) // 2
+        return images[..., top : top + h, left : left + w]
+    b = images.shape[0]
+    tops = torch.randint(0, height - h + 1, (b,), generator=generator, device=generator.device if generator else None)
+    lefts = torch.randint(0, width - w + 1, (b,), generator=generator, device=generator.device if generator else None)
+    return torch.stack(
+        [images[i, ..., int(top) : int(top) + h, int(left) : int(left) + w] for i, (top, left) in enumerate(zip(tops, lefts))]
+    )
 
 
 def replace_batchnorm_with_groupnorm(module: nn.Module, channels_per_group: int = 16) -> nn.Module:
@@ -42,17 +61,9 @@ class ResNetImageEncoder(nn.Module):
         feature_dim = backbone.fc.in_features
         self.trunk = nn.Sequential(*list(backbone.children())[:-2])  # drop avgpool and fc
         self.project = nn.Linear(feature_dim, config.dim_model)
-        if config.crop_shape is not None:
-            self.train_crop = RandomCrop(config.crop_shape) if config.crop_is_random else CenterCrop(config.crop_shape)
-            self.eval_crop = CenterCrop(config.crop_shape)
-        else:
-            self.train_crop = self.eval_crop = None
 
     def forward(self, images: Tensor) -> Tensor:
-        """(N, 3, H, W) images -> (N, dim_model) tokens."""
-        crop = self.train_crop if self.training else self.eval_crop
-        if crop is not None:
-            images = crop(images)
+        """(N, 3, H, W) images (already cropped, see `crop_images`) -> (N, dim_model) tokens."""
         features = self.trunk(images).mean(dim=(-2, -1))
         return self.project(features)
 
@@ -116,7 +127,6 @@ class ObservationEncoder(nn.Module):
             self.image_encoders = nn.ModuleList(ResNetImageEncoder(config) for _ in range(n_encoders))
         self.point_cloud_keys = [OBS_POINT_CLOUD] if config.point_cloud_feature is not None else []
         if self.point_cloud_keys:
-            # config.point_cloud_encoder == "dp3", the only choice so far (checked by the config).
             self.point_cloud_encoder = DP3Encoder(
                 in_channels=6 if config.use_point_cloud_color else 3,
                 out_dim=d,
@@ -133,9 +143,22 @@ class ObservationEncoder(nn.Module):
     def input_keys(self) -> list[str]:
         return self.vector_keys + self.image_keys + self.point_cloud_keys
 
-    def forward(self, batch: dict[str, Tensor]) -> Tensor:
+    def crop(self, batch: dict[str, Tensor], *, random: bool, generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        """`batch` with every camera's images cropped to `crop_shape` (`crop_images`); unchanged without it.
+        Training crops once and encodes the same view with the student and the teacher."""
+        if self.config.crop_shape is None or not self.image_keys:
+            return batch
+        out = dict(batch)
+        for key in self.image_keys:
+            out[key] = crop_images(batch[key], self.config.crop_shape, random=random, generator=generator)
+        return out
+
+    def forward(self, batch: dict[str, Tensor], cropped: bool = False) -> Tensor:
         """Expects each input key with a time axis: vectors (B, T, F), images (B, T, 3, H, W), point
-        clouds (B, T, num_points, 3 or 6)."""
+        clouds (B, T, num_points, 3 or 6). Images are centre-cropped to `crop_shape` unless `cropped` says
+        the caller has cropped them already (`crop`)."""
+        if not cropped:
+            batch = self.crop(batch, random=False)
         per_feature: list[Tensor] = []  # each (B, T, d)
         for key in self.vector_keys:
             per_feature.append(self.vector_proj[_module_key(key)](batch[key]))

@@ -16,7 +16,7 @@ from huggingface_hub import ModelCard, ModelCardData
 from lerobot import __version__ as lerobot_version
 
 from . import __version__ as plugin_version
-from .configuration_onestep_flow import DEFAULT_OBJECTIVE, DISTILL_L1_OBJECTIVE, PAPER_LOSS_OBJECTIVE, OneStepFlowConfig
+from .configuration_onestep_flow import OneStepFlowConfig
 from .pointcloud import OBS_POINT_CLOUD
 
 if TYPE_CHECKING:
@@ -112,41 +112,28 @@ A one-step (1 NFE) generative visuomotor policy (`onestep_flow`) trained with
 def _method_section(config: OneStepFlowConfig) -> str:
     switches = {"RCAF": config.use_rcaf, "DTFC": config.use_dtfc, "CFM": config.use_cfm}
     off = [name for name, on in switches.items() if not on]
-    if not any(switches.values()):
+    disabled = f", with {' and '.join(off)} disabled" if off else ""
+    if config.objective == "flow_matching" or not any(switches.values()):
         objective = (
-            "This checkpoint was trained with **plain conditional flow matching** (all three switches off), "
+            "This checkpoint was trained with **plain conditional flow matching** (`objective=flow_matching`), "
             "the multi-step baseline of the paper's ablation, not the one-step objective."
         )
-    elif config.use_rcaf and config.consistency_target == "maniflow":
+    elif config.objective == "maniflow":
         objective = (
-            "This checkpoint was trained with **ManiFlow's consistency target instead of RCAF** (the baseline "
-            "the paper compares against)" + (f", and with {' and '.join(off)} disabled." if off else ".")
+            "This checkpoint was trained with **ManiFlow's consistency target instead of RCAF** "
+            f"(`objective=maniflow`, the baseline the paper compares against){disabled}."
         )
-    elif off:
-        objective = f"This checkpoint was trained with an **ablated objective**: {' and '.join(off)} disabled."
+    elif config.objective == "paper":
+        objective = f"This checkpoint was trained with **the paper's objective** as written (`objective=paper`){disabled}."
     else:
-        objective = "This checkpoint was trained with the full objective (RCAF + DTFC + CFM)"
-        if _has_rcaf_recipe(config, DEFAULT_OBJECTIVE):
-            objective += " in the plugin's default form (`DEFAULT_OBJECTIVE`, measured departures from the paper)."
-        elif _has_rcaf_recipe(config, DISTILL_L1_OBJECTIVE):
-            objective += (
-                " in the plugin's default form of 2026-12-17 to 2026-12-23 (`DISTILL_L1_OBJECTIVE`: the default "
-                "less its energy score)."
-            )
-        elif _has_rcaf_recipe(config, PAPER_LOSS_OBJECTIVE):
-            objective += " as the paper writes it."
-        else:
-            objective += "."
-    if config.use_rcaf and config.teacher_path is not None:
+        objective = (
+            "This checkpoint was trained with the plugin's **default objective** (`objective=default`: measured "
+            f"departures from the paper, see the plugin's docs/method.md){disabled}."
+        )
+    if config.uses_consistency and config.teacher_path is not None:
         objective += (
             " Its consistency target came from a finished checkpoint, frozen (two-stage distillation, "
             "`teacher_path`, not in the paper), instead of the EMA."
-        )
-    elif config.use_rcaf and config.teacher_freeze_step:
-        objective += (
-            f" It was distilled in one run (`teacher_freeze_step={config.teacher_freeze_step}`, not in the paper): "
-            "flow matching until that step, then the EMA, frozen there, was the consistency part's teacher; "
-            "it acts with the student's weights."
         )
     if config.num_inference_steps == 1:
         span = 1 if config.uses_consistency else 0  # a model never trained on spans is queried at dt = 0
@@ -175,68 +162,26 @@ into a flow part and a consistency part, with an EMA copy of the network as teac
 """
 
 
-def _has_rcaf_recipe(config: OneStepFlowConfig, recipe: Mapping[str, Any]) -> bool:
-    """Whether `config` trains RCAF with every field of `recipe` (a named recipe's fields and values)."""
-    return config.consistency_target == "rcaf" and all(getattr(config, f) == v for f, v in recipe.items())
-
-
 def _rcaf_description(config: OneStepFlowConfig) -> str:
     """What this checkpoint's consistency part regressed onto, in the model card's words."""
-    loss = (
-        "regressed with absolute error (`consistency_loss=l1`, not in the paper)"
-        if config.consistency_loss == "l1"
-        else "regressed with squared error (the paper's Eq. 6)"
-    )
-    if config.consistency_target == "meanflow":
+    recipe = config.recipe
+    if recipe.target == "maniflow":
+        return "here replaced by ManiFlow's consistency-flow target (`objective=maniflow`), regressed with squared error."
+    if config.objective == "paper" or recipe.target != "rcaf":
         return (
-            "here replaced by MeanFlow's average-velocity identity (`consistency_target=meanflow`, not in the "
-            "paper), with its adaptively weighted squared error."
-        )
-    if config.consistency_target == "maniflow":
-        return f"here replaced by ManiFlow's consistency-flow target (`consistency_target=maniflow`), {loss}."
-    recipe = (config.rcaf_anchor, config.rcaf_form, config.rcaf_tail)
-    if recipe == ("data", "residual", "span"):
-        target = (
             "the span-conditioned velocity is trained towards the paper's target, built by the teacher from a "
-            "long-span prediction, an anchor step along the straight-line velocity and an "
-            f"{config.recursive_steps}-step recursive tail, with a clamped residual correction"
+            "long-span prediction, an anchor step along the straight-line velocity and a "
+            f"{config.tail_steps}-step recursive tail, with a clamped residual correction, regressed with squared "
+            "error (Eq. 6)."
         )
-    elif recipe == ("model", "direct", "instantaneous"):
-        target = (
-            "in its distillation form (the distillation recipe, a departure from the paper): the span-conditioned "
-            f"velocity is trained towards {config.recursive_steps + 1} Euler steps of the teacher's own "
-            "instantaneous velocity over the span (an anchor step and the recursive tail), so that the one-step "
-            "map distills the flow part's multi-step sampler"
-        )
-    else:
-        target = (
-            "the span-conditioned velocity is trained towards the teacher's target with "
-            f"`rcaf_anchor={config.rcaf_anchor}`, `rcaf_form={config.rcaf_form}`, `rcaf_tail={config.rcaf_tail}` "
-            f"and {config.recursive_steps} recursive steps"
-        )
-    warmup = (
-        f"; its target is warmed up from the sample's straight-line velocity `x1 - x0` over the first "
-        f"{config.consistency_warmup_steps} optimizer steps (`consistency_warmup_steps`, not in the paper)"
-        if config.consistency_warmup_steps
-        else ""
-    )
-    return f"{target}, {loss}{warmup}.{_energy_description(config)}"
-
-
-def _energy_description(config: OneStepFlowConfig) -> str:
-    """The energy term on the one-step map (`energy_weight`), if this checkpoint trained one, in the card's words."""
-    if not config.uses_energy:
-        return ""
-    reference = (
-        "the observation's demonstrated chunk (the energy score, `energy_reference=data`)"
-        if config.energy_reference == "data"
-        else "the teacher's targets for the same noise (`energy_reference=teacher`)"
-    )
-    start = f", from optimizer step {config.energy_start_step}" if config.energy_start_step else ""
     return (
-        f" Its one-step chunks from {config.energy_draws} noise draws per observation were also compared with "
-        f"{reference} by an energy distance (`energy_weight={config.energy_weight}`{start}, not in the paper), "
-        "so that the one-step map keeps the demonstrations' share of each route."
+        "in its distillation form (a departure from the paper): the span-conditioned velocity is trained towards "
+        f"{config.tail_steps + 1} Euler steps of the teacher's own instantaneous velocity over the span (an anchor "
+        "step and the recursive tail), so that the one-step map distills the flow part's multi-step sampler, "
+        f"regressed with absolute error after a {recipe.warmup_steps}-step warm-up from the straight-line velocity "
+        f"`x1 - x0`. Its one-step chunks from {recipe.energy_draws} noise draws per observation are also scored "
+        "against the demonstrated chunk by an energy score, so that the one-step map keeps the demonstrations' "
+        "share of each route."
     )
 
 
@@ -244,11 +189,8 @@ def _configuration_section(config: OneStepFlowConfig) -> str:
     # (config field, the paper's symbol or "") for the fields that define the model and the objective.
     fields = [
         ("n_obs_steps", ""), ("horizon", "H"), ("n_action_steps", ""), ("num_inference_steps", "NFE"),
-        ("use_ema_for_inference", ""), ("use_rcaf", ""), ("use_dtfc", ""), ("use_cfm", ""),
-        ("consistency_target", ""), ("flow_batch_ratio", "r_flow"), ("dt_min", ""), ("anchor_ratio", "rho"),
-        ("recursive_steps", "N"), ("rcaf_anchor", ""), ("rcaf_form", ""), ("rcaf_tail", ""),
-        ("rcaf_query_fraction", ""), ("consistency_loss", ""), ("consistency_warmup_steps", ""),
-        ("teacher_freeze_step", ""), ("energy_weight", ""), ("energy_reference", ""), ("energy_draws", ""),
+        ("use_ema_for_inference", ""), ("objective", ""), ("use_rcaf", ""), ("use_dtfc", ""), ("use_cfm", ""),
+        ("flow_batch_ratio", "r_flow"), ("dt_min", ""), ("anchor_ratio", "rho"), ("tail_steps", "N"),
         ("residual_clamp", "gamma"), ("freq_weight", "lambda_freq"),
         ("freq_warmup_steps", "E_warmup"), ("focal_alpha", "alpha"), ("mask_sigma", "sigma"),
         ("cfm_margin", "m"), ("cfm_weight", "lambda_CFM"), ("ema_decay", "beta"),

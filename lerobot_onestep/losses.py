@@ -25,7 +25,6 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor
-from torch.nn.attention import SDPBackend, sdpa_kernel
 
 VelocityField = Callable[[Tensor, Tensor, Tensor], Tensor]
 """A velocity field ``v(x, t, dt)`` with ``x`` of shape (B, H, D) and ``t``, ``dt`` of shape (B,)."""
@@ -176,8 +175,8 @@ def flow_matching_loss(v_pred: Tensor, v_target: Tensor, valid: Tensor | None = 
 # ========= RCAF: Recursive Consistent Action Flow ============
 
 
-RCAF_ANCHORS = ("data", "model", "scheduled")
-"""Anchor velocities of `rcaf_target`: the paper's ``v_true``, the teacher's ``teacher(x_s, t_s, 0)``, or a blend."""
+RCAF_ANCHORS = ("data", "model")
+"""Anchor velocities of `rcaf_target`: the paper's ``v_true`` or the teacher's ``teacher(x_s, t_s, 0)``."""
 RCAF_FORMS = ("residual", "direct")
 """Forms of `rcaf_target`: the paper's ``v_long - clamp(xi)`` or the unit-gain ``rho v_anchor + D_rec / span``."""
 RCAF_TAILS = ("span", "instantaneous")
@@ -214,7 +213,6 @@ def rcaf_target(
     residual_clamp: float,
     anchor: str = "data",
     form: str = "residual",
-    anchor_weight: float = 1.0,
     tail: str = "span",
 ) -> RCAFTarget:
     """Build the RCAF velocity target of Algorithm 1, with ``xi`` from Eq. 5 (eq:xi_combined).
@@ -233,8 +231,6 @@ def rcaf_target(
       ``teacher(x_s, t_s, 0)``, the marginal velocity the flow part trains. The tail then starts from a
       point that depends on ``x_s`` only, and the fixed point is the flow map itself (up to the
       anchor step's Euler error).
-    * ``anchor="scheduled"``: ``(1 - anchor_weight) v_true + anchor_weight teacher(x_s, t_s, 0)``; the
-      caller moves ``anchor_weight`` from 0 to 1 over training so a young teacher is not trusted.
     * ``form="direct"``: ``v_target = rho v_anchor + D_rec / span``, the same fixed point with unit gain
       and no ``v_long`` call (the residual form's ``(1 - k) v_long`` term has gain ``k - 1`` on the
       teacher's own long-span error).
@@ -256,8 +252,6 @@ def rcaf_target(
         residual_clamp: gamma > 0: elementwise bound on ``|xi|`` (residual form only).
         anchor: one of `RCAF_ANCHORS` (default "data", the paper).
         form: one of `RCAF_FORMS` (default "residual", the paper).
-        anchor_weight: lambda in [0, 1], the model velocity's share of a "scheduled" anchor; ignored
-            by the other anchors.
         tail: one of `RCAF_TAILS` (default "span", the paper).
 
     Returns:
@@ -275,8 +269,6 @@ def rcaf_target(
         raise ValueError(f"form must be one of {RCAF_FORMS}, got {form!r}")
     if tail not in RCAF_TAILS:
         raise ValueError(f"tail must be one of {RCAF_TAILS}, got {tail!r}")
-    if not 0.0 <= anchor_weight <= 1.0:
-        raise ValueError(f"anchor_weight must be in [0, 1], got {anchor_weight}")
     _check_spans(x0, x1, t_start, span, allow_zero_span=False)
 
     with torch.no_grad():
@@ -290,11 +282,10 @@ def rcaf_target(
         v_long = teacher(x_start, t_start, span) if form == "residual" else None
 
         # 2. Anchor step: follow the anchor velocity (the paper: the OT velocity) for rho * span.
-        if anchor == "data" or (anchor == "scheduled" and anchor_weight == 0.0):
+        if anchor == "data":
             v_anchor = v_true
         else:
-            v_model = teacher(x_start, t_start, torch.zeros_like(span))
-            v_anchor = v_model if anchor == "model" else torch.lerp(v_true, v_model, anchor_weight)
+            v_anchor = teacher(x_start, t_start, torch.zeros_like(span))
         dt_anchor = anchor_ratio * span
         t_1 = t_start + dt_anchor
         x_curr = x_start + v_anchor * _per_sample(dt_anchor, x0)
@@ -348,12 +339,8 @@ def rcaf_loss(v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None, *, 
 # ========= Energy distance: the one-step map's chunks against a reference set, per observation ==========
 
 
-# What the energy term compares the student's one-step chunks with (`OneStepFlowConfig.energy_reference`).
-ENERGY_REFERENCES = ("teacher", "data")
-
-
 def energy_distance(
-    samples: Tensor, reference: Tensor, valid: Tensor | None = None, *, power: float = 1.0
+    samples: Tensor, reference: Tensor, valid: Tensor | None = None
 ) -> Tensor:
     """Energy distance between two sets of action chunks drawn for each observation (not in the paper).
 
@@ -361,9 +348,9 @@ def energy_distance(
     one-step map from M noise draws) and ``reference[g]`` N chunks of another (the teacher's; or, N = 1, the
     observation's demonstrated chunk, where the value is the energy score, a proper scoring rule), and
 
-        D^2 = 2 E||X - Y||^b - E||X - X'||^b - E||Y - Y'||^b       (Szekely and Rizzo's energy distance)
+        D^2 = 2 E||X - Y|| - E||X - X'|| - E||Y - Y'||       (Szekely and Rizzo's energy distance)
 
-    with each expectation over the group's pairs, E||X - X'||^b and E||Y - Y'||^b over distinct pairs only (the
+    with each expectation over the group's pairs, E||X - X'|| and E||Y - Y'|| over distinct pairs only (the
     unbiased U-statistic, so a single estimate can be slightly negative). ||.|| is the RMS distance over the
     chunk's real elements, a scaled Euclidean norm, so D^2 >= 0 in expectation with equality only when the two
     distributions are the same. Unlike a paired regression onto each noise draw's teacher target, it is not
@@ -371,23 +358,17 @@ def energy_distance(
     reference pays for it through the first term, a set that blends the modes through the second. Only
     ``samples`` should carry gradient; the last term is a constant that makes the value an estimate of D^2.
 
-    Here b = ``power`` in (0, 2): b = 1 is the energy distance, other b its generalized form, which also
-    vanishes only for equal distributions (at b = 2 it reduces to 2 ||E X - E Y||^2, the means alone, so 2 is
-    refused). The value is homogeneous of degree b in the chunks, so its gradient is of degree b - 1: at b = 1
-    a sample's pull and push keep their size however close the two sets are, for b > 1 they fade with the
-    sets' spread.
+    Each sample's pull and push keep their size however close the two sets already are (the value is
+    homogeneous of degree 1 in the chunks).
 
     Args:
         samples: (G, M, H, D) chunks, M >= 2 per group.
         reference: (G, N, H, D) chunks, N >= 1 per group (N >= 2 for the last term; it is 0 for N = 1).
         valid: optional (G, H) mask of the group's real horizon steps (the observation's, shared by its chunks).
-        power: the exponent b on each distance, in (0, 2). Default 1.
 
     Returns:
         A scalar, the mean of the per-group estimates.
     """
-    if not 0.0 < power < 2.0:
-        raise ValueError(f"power must be in (0, 2), got {power}")
     if samples.dim() != 4 or reference.dim() != 4:
         raise ValueError(
             f"samples and reference must have shape (G, M, H, D), got {tuple(samples.shape)} and "
@@ -413,10 +394,10 @@ def energy_distance(
     count = (weights.sum(dim=1) * dim).clamp_min(1.0)[:, None, None]
 
     def rms_distances(a: Tensor, b: Tensor) -> Tensor:
-        """||a_i - b_j||^power for every pair, ||.|| the RMS distance."""
+        """||a_i - b_j|| for every pair, ||.|| the RMS distance."""
         diff = a[:, :, None] - b[:, None, :]
         # The small constant keeps the gradient finite where two chunks coincide.
-        return (diff.square().sum(dim=(-2, -1)) / count + 1e-12).pow(power / 2)
+        return (diff.square().sum(dim=(-2, -1)) / count + 1e-12).sqrt()
 
     def mean_distinct(pairwise: Tensor) -> Tensor:
         n = pairwise.shape[1]
@@ -430,99 +411,6 @@ def energy_distance(
     with torch.no_grad():
         within_reference = mean_distinct(rms_distances(reference, reference))
     return (2 * cross - within_samples - within_reference).mean()
-
-
-# ========= MeanFlow: the average-velocity identity ============
-
-
-MEANFLOW_VELOCITIES = ("data", "model")
-"""Instantaneous velocities of `meanflow_target`: the sample's conditional ``x1 - x0`` (MeanFlow, MP1) or the
-network's own ``network(x_t, t, 0)``."""
-
-
-def meanflow_target(
-    network: VelocityField,
-    x0: Tensor,
-    x1: Tensor,
-    t_start: Tensor,
-    span: Tensor,
-    *,
-    velocity: str = "model",
-) -> tuple[Tensor, Tensor]:
-    """The MeanFlow target (Geng et al. 2025, Eq. 6; MP1 for 1-NFE manipulation) for the span-conditioned output.
-
-    The span-conditioned output ``u(x, t, dt)`` is the average velocity over ``[t, t + dt]`` of the flow
-    through ``x`` at ``t`` (``t = 0`` noise, ``t = 1`` data, the input at the *start* of the span):
-    ``dt u(x_t, t, dt) = int_t^{t + dt} v(x_s, s) ds``. Holding the end ``tau = t + dt`` fixed and
-    differentiating in the start time ``t`` along the trajectory gives ``-u + dt D u = -v``, the identity
-
-        u(x_t, t, dt) = v(x_t, t) + dt * D u,    D u = d_x u . v + d_t u - d_dt u,
-
-    and the target ``v_target = sg(v + dt * D u)``, with ``D u`` one forward-mode
-    ``torch.func.jvp`` of ``network`` at ``(x_t, t, dt)`` along the tangents ``(v, 1, -1)``. (MeanFlow writes
-    ``u = v - (t - r) du/dt``: its time runs from data at 0 to noise at 1 and the span is ``[r, t]``.) The
-    exact average velocity is a fixed point of this target whatever the data; at ``dt = 0`` the target is
-    ``v`` itself.
-
-    ``velocity`` selects the instantaneous velocity ``v`` (both in the identity and as the jvp's tangent):
-
-    * ``"data"``: the sample's conditional OT velocity ``x1 - x0`` (MeanFlow, MP1). The target is affine in
-      ``v``, so its mean given ``x_t`` is the target built on the marginal velocity: unbiased, but it carries
-      the variance of ``x1`` given ``x_t``.
-    * ``"model"`` (default): the network's own instantaneous velocity ``network(x_t, t, 0)``, the marginal
-      velocity the flow part trains; one more network call and no variance from ``x1``. Measured reason in
-      docs/method.md ("MeanFlow").
-
-    The jvp runs with scaled-dot-product attention held to its math backend
-    (``torch.nn.attention.sdpa_kernel``): the fused CPU kernel has no forward-mode derivative.
-
-    Args:
-        network: average-velocity field ``u(x, t, dt)`` the jvp goes through; only called under
-            ``torch.no_grad``. Its ``dt = 0`` output is the instantaneous velocity.
-        x0: (B, H, D) noise.
-        x1: (B, H, D) expert action chunk.
-        t_start: (B,) start time ``t`` of the span, ``t >= 0``.
-        span: (B,) span ``dt >= 0`` with ``t_start + span <= 1``.
-        velocity: one of `MEANFLOW_VELOCITIES` (default "model").
-
-    Returns:
-        (x_t, v_target), both detached, of shape (B, H, D): the OT-path state at ``t_start`` (Eq. 2), the
-        student's input, and its target.
-    """
-    if velocity not in MEANFLOW_VELOCITIES:
-        raise ValueError(f"velocity must be one of {MEANFLOW_VELOCITIES}, got {velocity!r}")
-    _check_spans(x0, x1, t_start, span, allow_zero_span=True)
-
-    with torch.no_grad():
-        t_b = _per_sample(t_start, x0)
-        x_t = (1.0 - t_b) * x0 + t_b * x1
-        v = x1 - x0 if velocity == "data" else network(x_t, t_start, torch.zeros_like(span))
-        tangents = (v, torch.ones_like(t_start), -torch.ones_like(span))
-        with sdpa_kernel(SDPBackend.MATH):
-            _, du = torch.func.jvp(network, (x_t, t_start, span), tangents)
-        v_target = v + _per_sample(span, x0) * du
-    return x_t.detach(), v_target.detach()
-
-
-def meanflow_loss(
-    v_pred: Tensor, v_target: Tensor, valid: Tensor | None = None, *, power: float = 1.0, eps: float = 1e-3
-) -> Tensor:
-    """MeanFlow's adaptively weighted regression onto `meanflow_target` (Geng et al. 2025, Sec. 4.3).
-
-    ``mean_b sg(w_b) * e_b`` with ``e_b = masked_mean((v_pred - v_target)^2)`` and
-    ``w_b = 1 / (e_b + eps)^power``: ``power = 0`` is `rcaf_loss`'s plain squared error, ``power = 1``
-    MeanFlow's choice on ImageNet (a gradient ``2 (v_pred - v_target) / (e_b + eps)``, bounded whatever
-    the target's size). The target is built from the network's own derivative, whose size plain squared
-    error would pass on unbounded. Distances are means over elements here (MeanFlow sums them), so
-    ``eps`` is per element. Returns a scalar.
-    """
-    if not power >= 0.0:
-        raise ValueError(f"power must be >= 0, got {power}")
-    if not eps > 0.0:
-        raise ValueError(f"eps must be > 0, got {eps}")
-    _check_action_pair("v_pred", v_pred, "v_target", v_target)
-    error = masked_mean((v_pred - v_target).square(), valid)
-    return (error / (error.detach() + eps) ** power).mean()
 
 
 # ========= DTFC: Dual-Timestep Frequency Consistency ============
@@ -638,47 +526,27 @@ def spectral_relative_error(
 # ========= CFM: Contrastive Flow Matching ============
 
 
-CFM_NEGATIVES = ("rolled_target", "shared_noise")
-"""Negatives of `cfm_terms`: the paper's rolled targets, or the other samples' actions from this noise."""
-
-
 def cfm_terms(
     v_pred: Tensor,
     v_target: Tensor,
     valid: Tensor | None = None,
-    *,
-    negatives: str = "rolled_target",
-    noise: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Per-sample positive and negative distances of Eq. 11 (eq:loss_cfm), steps 1-3 of Algorithm 3.
 
     ``L_pos = masked_mean((v_pred - v_target)^2)`` and ``L_neg = masked_mean((v_pred - v_neg)^2)``.
-    With the paper's ``negatives="rolled_target"``, ``v_neg = roll(v_target, 1, dim=0)``: sample ``i`` is
+    The paper's negatives: ``v_neg = roll(v_target, 1, dim=0)``: sample ``i`` is
     pushed away from the target of sample ``i - 1`` (in-batch cyclic negatives). That target starts
     from another, independent noise draw, so ``L_neg`` stays at about 1 per element or more whatever
     the network does, and the paper's margin 0.4 almost never engages the hinge (docs/method.md).
 
-    ``negatives="shared_noise"`` (not in the paper) keeps the sample's own noise ``x0`` (``noise``) and
-    swaps in the other sample's action: ``v_neg = roll(x1, 1, dim=0) - x0`` with ``x1 = v_target +
-    noise``. Then ``L_neg - L_pos`` measures how far apart the two scenes' actions are, and the hinge
-    acts on pairs whose actions are closer than the margin. For ``L_neg`` a step counts only when it
-    is real in both the sample and its negative, since a padded target step is not an action of the
-    other scene.
+    A padded step counts in ``L_neg`` only where it is real in both the sample and its negative.
 
     Returns:
         (L_pos, L_neg), each of shape (B,).
     """
     _check_action_pair("v_pred", v_pred, "v_target", v_target)
     _check_valid(valid, v_pred)
-    if negatives not in CFM_NEGATIVES:
-        raise ValueError(f"negatives must be one of {CFM_NEGATIVES}, got {negatives!r}")
-    if negatives == "shared_noise":
-        if noise is None:
-            raise ValueError("negatives='shared_noise' needs the flow part's noise x0 (noise=...)")
-        _check_action_pair("v_pred", v_pred, "noise", noise)
-        v_neg = (v_target + noise).roll(1, dims=0) - noise
-    else:
-        v_neg = v_target.roll(1, dims=0)
+    v_neg = v_target.roll(1, dims=0)
     if valid is None:
         valid_neg = None
     else:
@@ -696,8 +564,6 @@ def cfm_loss(
     margin: float,
     weight: float,
     valid: Tensor | None = None,
-    negatives: str = "rolled_target",
-    noise: Tensor | None = None,
 ) -> Tensor:
     """Contrastive Flow Matching loss, Eq. 11 (eq:loss_cfm) / Algorithm 3.
 
@@ -709,8 +575,6 @@ def cfm_loss(
         margin: m >= 0, hinge margin on the negative distance.
         weight: lambda_CFM >= 0, weight of the repulsive term.
         valid: optional (B, H) mask of real horizon steps.
-        negatives: "rolled_target" (the paper) or "shared_noise" (see `cfm_terms`).
-        noise: (B, H, D) the noise ``x0`` of the flow part; needed by "shared_noise".
 
     Returns:
         Scalar loss.
@@ -725,7 +589,7 @@ def cfm_loss(
         raise ValueError(
             f"batch size of the flow part must be >= 2 for in-batch negatives, got {v_pred.shape[0]}"
         )
-    l_pos, l_neg = cfm_terms(v_pred, v_target, valid, negatives=negatives, noise=noise)
+    l_pos, l_neg = cfm_terms(v_pred, v_target, valid)
     return (l_pos + weight * F.relu(margin - l_neg)).mean()
 
 

@@ -81,8 +81,9 @@ class OneStepFlowModel(nn.Module):
             timestep_embed_dim=config.timestep_embed_dim,
         )
 
-    def encode(self, observation: dict[str, Tensor]) -> Tensor:
-        return self.encoder(observation)
+    def encode(self, observation: dict[str, Tensor], cropped: bool = False) -> Tensor:
+        """Conditioning tokens of an observation window; images are centre-cropped unless `cropped`."""
+        return self.encoder(observation, cropped=cropped)
 
     def velocity(self, x: Tensor, t: Tensor, dt: Tensor, cond: Tensor) -> Tensor:
         return self.ditx(x, t, dt, cond)
@@ -203,7 +204,6 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         self._obs_queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self.model.encoder.input_keys}
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
         self._last_action: Tensor | None = None
-        self._episode_noise: Tensor | None = None  # x0 of every chunk this episode (`episode_noise`)
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -213,18 +213,13 @@ class OneStepFlowPolicy(PreTrainedPolicy):
     # ========= EMA teacher =========
 
     def current_ema_decay(self) -> float:
-        """EMA decay for the next update, with the optional warm-up min(beta, (1 + n) / (10 + n))."""
+        """EMA decay for the next update, with the warm-up min(beta, (1 + n) / (10 + n)) of diffusers' EMAModel."""
         n = int(self.optimizer_step.item())
-        if not self.config.ema_warmup:
-            return self.config.ema_decay
         return min(self.config.ema_decay, (1 + n) / (10 + n))
 
     @torch.no_grad()
     def update(self) -> None:
         """After each optimizer step: theta_EMA <- beta theta_EMA + (1 - beta) theta (Algorithm 4, line 12)."""
-        if self.teacher_frozen():
-            self.optimizer_step += 1  # `teacher_freeze_step`: from K on the EMA is the frozen teacher
-            return
         decay = self.current_ema_decay()
         ema_params = list(self.ema_model.parameters())
         params = [p.detach() for p in self.model.parameters()]
@@ -245,25 +240,12 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         generator.manual_seed((int(self.noise_seed.item()) + 1_000_003 * step + 7919 * rank) % 2**63)
         return generator
 
-    def anchor_weight(self) -> float:
-        """The model velocity's share of a "scheduled" RCAF anchor: min(1, step / rcaf_anchor_warmup_steps)."""
-        if self.config.rcaf_anchor_warmup_steps == 0:
-            return 1.0
-        return min(1.0, int(self.optimizer_step.item()) / self.config.rcaf_anchor_warmup_steps)
-
     def consistency_target_weight(self) -> float:
-        """The teacher target's share of the consistency target: min(1, (step - K) / consistency_warmup_steps),
-        with K the `teacher_freeze_step` (0 when off), where the consistency part starts."""
-        if self.config.consistency_warmup_steps == 0:
+        """The teacher target's share of the consistency target: min(1, step / the objective's warm-up steps)."""
+        warmup = self.config.recipe.warmup_steps
+        if warmup == 0:
             return 1.0
-        steps = int(self.optimizer_step.item()) - self.config.teacher_freeze_step
-        return min(1.0, max(0, steps) / self.config.consistency_warmup_steps)
-
-    def energy_active(self) -> bool:
-        """Whether this step adds the energy term: the config trains it (`OneStepFlowConfig.uses_energy`) and
-        the optimizer step has reached `energy_start_step`."""
-        cfg = self.config
-        return cfg.uses_energy and int(self.optimizer_step.item()) >= cfg.energy_start_step
+        return min(1.0, int(self.optimizer_step.item()) / warmup)
 
     def curriculum_alpha(self) -> float:
         """DTFC curriculum alpha_curr = min(1, step / freq_warmup_steps) in optimizer steps."""
@@ -272,24 +254,6 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         return min(1.0, int(self.optimizer_step.item()) / self.config.freq_warmup_steps)
 
     # ========= two-stage distillation =========
-
-    def teacher_frozen(self) -> bool:
-        """Whether a `teacher_freeze_step` run has reached its step K: the EMA is then the frozen teacher."""
-        return self.config.teacher_frozen_at(int(self.optimizer_step.item()))
-
-    def before_freeze(self) -> bool:
-        """Whether a `teacher_freeze_step` run is still before its step K (flow matching only)."""
-        return self.config.teacher_freeze_step > 0 and not self.teacher_frozen()
-
-    def acts_with_ema(self) -> bool:
-        """Whether the policy acts with the EMA's weights: `use_ema_for_inference`, except past a
-        `teacher_freeze_step` K, where the EMA is the frozen flow-matching teacher and the student acts."""
-        return self.config.use_ema_for_inference and not self.teacher_frozen()
-
-    def queries_spans(self) -> bool:
-        """Whether sampling queries the span dt = 1/N (the network was trained on spans) or dt = 0 (flow
-        matching): a `teacher_freeze_step` run has trained no span before its step K."""
-        return self.config.uses_consistency and not self.before_freeze()
 
     def consistency_teacher(self, device: torch.device) -> OneStepFlowModel:
         """The network that builds the consistency target: the EMA teacher, or with `teacher_path` the frozen
@@ -317,19 +281,6 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         for module in (self.model, self.ema_model):
             _copy_weights(module, teacher)
         logger.info("onestep_flow: student initialised from the teacher %s.", self._frozen_teacher_path)
-
-    @torch.no_grad()
-    def initialise_from_frozen_ema(self) -> None:
-        """Copy the EMA's weights into the student (in place, so the optimizer keeps its parameters): done by
-        the training forward of step K = `teacher_freeze_step`, the first one with the EMA frozen (the same
-        copy again, should that step run more than one forward)."""
-        _copy_weights(self.model, self.ema_model)
-        if not getattr(self, "_logged_freeze", False):
-            logger.info(
-                "onestep_flow: step %d (teacher_freeze_step): the EMA is now the frozen teacher and the student "
-                "starts from its weights.", self.config.teacher_freeze_step,
-            )
-            object.__setattr__(self, "_logged_freeze", True)
 
     # ========= input checking =========
 
@@ -392,7 +343,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
     # ========= inference =========
 
     def _acting_model(self) -> OneStepFlowModel:
-        return self.ema_model if self.acts_with_ema() else self.model
+        return self.ema_model if self.config.use_ema_for_inference else self.model
 
     def sample_chunk(self, window: dict[str, Tensor], noise: Tensor | None = None, num_steps: int | None = None) -> Tensor:
         """Generate a full action chunk (B, horizon, action_dim) by Euler integration from noise.
@@ -420,7 +371,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                 raise ValueError(f"noise has shape {tuple(noise.shape)}; expected {shape}.")
             x = noise.to(device=cond.device, dtype=cond.dtype)
         step = 1.0 / num_steps
-        dt = torch.full((b,), step if self.queries_spans() else 0.0, device=cond.device)
+        dt = torch.full((b,), step if self.config.uses_consistency else 0.0, device=cond.device)
         path = [x]
         for i in range(num_steps):
             t = torch.full((b,), i * step, device=cond.device)
@@ -457,8 +408,6 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             queue.append(latest)
         if len(self._action_queue) == 0:
             window = {key: torch.stack(list(queue), dim=1) for key, queue in self._obs_queues.items()}
-            if noise is None and self.config.episode_noise:
-                noise = self._episode_start_noise(window)
             chunk = self.predict_action_chunk(window, noise=noise)
             if not torch.isfinite(chunk).all():
                 chunk = self._handle_nonfinite(chunk)
@@ -474,13 +423,6 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         """Acting noise x0 of standard deviation `noise_scale`, one chunk per batch element."""
         return self.config.noise_scale * torch.randn(self._chunk_shape(batch_size), device=device, dtype=dtype)
 
-    def _episode_start_noise(self, window: dict[str, Tensor]) -> Tensor:
-        """This episode's x0 (`episode_noise`): drawn at its first chunk, then the same for every chunk."""
-        if self._episode_noise is None:
-            like = next(iter(window.values()))
-            self._episode_noise = self._draw_noise(like.shape[0], like.device)
-        return self._episode_noise
-
     def _handle_nonfinite(self, chunk: Tensor) -> Tensor:
         message = "onestep_flow produced a non-finite action chunk (NaN or inf)"
         if self.config.on_nonfinite_action == "hold" and self._last_action is not None:
@@ -494,8 +436,10 @@ class OneStepFlowPolicy(PreTrainedPolicy):
     # ========= training (Algorithm 4) =========
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
-        """One training step's loss L_RCAF + L_CFM + lambda_freq * alpha_curr * L_DTFC and diagnostics."""
+        """One training step's loss L_RCAF + L_CFM + lambda_freq * alpha_curr * L_DTFC (+ the default objective's
+        energy score) and diagnostics."""
         cfg = self.config
+        recipe = cfg.recipe
         window = self._observation_window(batch)
         if ACTION not in batch:
             raise ValueError(f"onestep_flow.forward needs '{ACTION}' in the batch; got keys {sorted(batch)}.")
@@ -512,9 +456,8 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         # into a flow part (>= 2 samples for CFM's in-batch negatives) and a consistency part trains the
         # flow part only, with plain flow matching below 2 samples, instead of ending the run.
         undersized = b < cfg.min_batch_size()
-        # `teacher_freeze_step` K: flow matching over the whole batch before K, the consistency part from K.
-        use_consistency = cfg.uses_consistency and not undersized and not self.before_freeze()
-        use_cfm = cfg.use_cfm and b >= 2
+        use_consistency = cfg.uses_consistency and not undersized
+        use_cfm = cfg.uses_cfm and b >= 2
         if undersized:
             logger.warning(
                 "onestep_flow: a batch of %d samples is too small to split (flow_batch_ratio=%s, min %d); "
@@ -530,13 +473,12 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         # 0. Two-stage distillation starts from the finished teacher's weights.
         if cfg.teacher_path is not None and int(self.optimizer_step.item()) == 0 and self.training:
             self.initialise_from_teacher(device)
-        # In one run (`teacher_freeze_step`), the student starts its distillation from the frozen EMA's weights.
-        if cfg.teacher_freeze_step > 0 and int(self.optimizer_step.item()) == cfg.teacher_freeze_step and self.training:
-            self.initialise_from_frozen_ema()
 
-        # 1. Encode observations once; every student call below reuses these tokens.
-        cond = self.model.encode(window)
+        # 1. Encode observations once; every student call below reuses these tokens. Images are cropped once,
+        # so the teacher's target below is built from the same view as the prediction it supervises.
         gen = self.training_generator(device)
+        window = self.model.encoder.crop(window, random=self.training, generator=gen)
+        cond = self.model.encode(window, cropped=True)
         x0 = torch.randn(x1.shape, generator=gen, device=device, dtype=x1.dtype)
 
         # 2. Partition the batch into the flow part (F) and the consistency part (C).
@@ -549,7 +491,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         t_a = torch.rand(n_flow, generator=gen, device=device)
         x_a = (1 - t_a)[:, None, None] * x0_f + t_a[:, None, None] * x1_f
         inputs_x, inputs_t, inputs_dt, inputs_cond = [x_a], [t_a], [torch.zeros_like(t_a)], [cond[flow]]
-        if cfg.use_dtfc:
+        if cfg.uses_dtfc:
             t_b = torch.rand(n_flow, generator=gen, device=device)
             x_b = x_a + (t_b - t_a)[:, None, None] * v_true_f
             inputs_x.append(x_b), inputs_t.append(t_b), inputs_dt.append(torch.zeros_like(t_b))
@@ -564,47 +506,19 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             n_cons = b - n_flow
             teacher_model = self.consistency_teacher(device)
             with torch.no_grad():
-                teacher_cond = teacher_model.encode({k: v[cons] for k, v in window.items()})
+                teacher_cond = teacher_model.encode({k: v[cons] for k, v in window.items()}, cropped=True)
 
             def teacher(x: Tensor, t: Tensor, dt: Tensor) -> Tensor:
                 return teacher_model.velocity(x, t, dt, teacher_cond)
 
-            if cfg.consistency_target in ("rcaf", "meanflow"):
+            if recipe.target == "rcaf":
                 span = cfg.dt_min + (1 - cfg.dt_min) * torch.rand(n_cons, generator=gen, device=device)
                 t_s = (1 - span) * torch.rand(n_cons, generator=gen, device=device)
                 # Query coverage: a share of the part sits exactly at (t_s, span) = (0, 1), the only point
                 # 1-NFE inference queries (uniform spans and starts reach it with probability 0).
-                at_query = torch.rand(n_cons, generator=gen, device=device) < cfg.rcaf_query_fraction
+                at_query = torch.rand(n_cons, generator=gen, device=device) < recipe.query_fraction
                 span = torch.where(at_query, torch.ones_like(span), span)
                 t_s = torch.where(at_query, torch.zeros_like(t_s), t_s)
-            energy_teacher = False
-            if self.energy_active():
-                # The energy term's chunks: each observation of the part again, from `energy_draws` fresh noise
-                # draws at the query point (0, 1), drawn last so that the rest of the step is the same with the
-                # term or without it. Their student rows follow the part's in the batched call. Against the
-                # teacher, the draws join the part's target calls (their start x_s is x0_e, at t_s = 0).
-                n_energy = n_cons * cfg.energy_draws
-                repeat = torch.arange(n_cons, device=device).repeat_interleave(cfg.energy_draws)
-                x0_e = torch.randn((n_energy, *x1.shape[1:]), generator=gen, device=device, dtype=x1.dtype)
-                energy_teacher = cfg.energy_reference == "teacher"
-                if energy_teacher:
-                    x0_c, x1_c = torch.cat([x0_c, x0_e]), torch.cat([x1_c, x1_c[repeat]])
-                    teacher_cond = torch.cat([teacher_cond, teacher_cond[repeat]])
-                    span = torch.cat([span, torch.ones(n_energy, device=device)])
-                    t_s = torch.cat([t_s, torch.zeros(n_energy, device=device)])
-            if cfg.consistency_target == "meanflow":
-                # The jvp goes through the teacher (the EMA), not the student under stop-gradient as in
-                # MeanFlow: the target is built from the network's own derivative, and the EMA's lag keeps it
-                # from moving with every step it drives (as in consistency training); the warmed-up EMA tracks
-                # the student closely early on, and at convergence the two are the same fixed point. A frozen
-                # `teacher_path` checkpoint must have learnt spans (`OneStepFlowConfig.span_queries`); its field
-                # is then the one the identity is taken of.
-                x_s, v_target_c = losses.meanflow_target(
-                    teacher, x0_c, x1_c, t_s, span, velocity=cfg.meanflow_velocity
-                )
-                info["meanflow_target_rms"] = v_target_c.square().mean().sqrt().item()
-            elif cfg.consistency_target == "rcaf":
-                anchor_weight = self.anchor_weight()
                 rcaf = losses.rcaf_target(
                     teacher,
                     x0_c,
@@ -612,45 +526,45 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                     t_s,
                     span,
                     anchor_ratio=cfg.anchor_ratio,
-                    recursive_steps=cfg.recursive_steps,
+                    recursive_steps=cfg.tail_steps,
                     residual_clamp=cfg.residual_clamp,
-                    anchor=cfg.rcaf_anchor,
-                    form=cfg.rcaf_form,
-                    anchor_weight=anchor_weight,
-                    tail=cfg.rcaf_tail,
+                    anchor=recipe.anchor,
+                    form=recipe.form,
+                    tail=recipe.tail,
                 )
                 x_s, v_target_c = rcaf.x_start, rcaf.v_target
-                # The diagnostics describe the part's own draws (the energy draws, if any, follow them).
-                part = slice(0, n_cons)
                 if rcaf.xi is not None:
-                    xi_abs = rcaf.xi[part].abs()
+                    xi_abs = rcaf.xi.abs()
                     info["rcaf_xi_max"] = xi_abs.max().item()
                     info["rcaf_xi_clamped_frac"] = (xi_abs >= cfg.residual_clamp).float().mean().item()
-                if cfg.rcaf_anchor != "data":
+                if recipe.anchor != "data":
                     # How far the teacher's marginal velocity is from the sample's own OT velocity: the
                     # part of x1 the paper's anchor would have carried into the tail.
-                    gap = (rcaf.v_anchor[part] - (x1_c - x0_c)[part]).square().mean().sqrt()
-                    info["rcaf_anchor_gap_rms"] = gap.item()
-                    info["rcaf_anchor_weight"] = anchor_weight
-                info["rcaf_target_rms"] = v_target_c[part].square().mean().sqrt().item()
+                    info["rcaf_anchor_gap_rms"] = (rcaf.v_anchor - (x1_c - x0_c)).square().mean().sqrt().item()
+                info["rcaf_target_rms"] = v_target_c.square().mean().sqrt().item()
             else:
                 grid = torch.tensor(MANIFLOW_TIME_GRID, device=device)
                 t_s = grid[torch.randint(len(grid), (n_cons,), generator=gen, device=device)]
                 span = torch.rand(n_cons, generator=gen, device=device)
                 x_s, v_target_c = losses.maniflow_target(teacher, x0_c, x1_c, t_s, span)
-            if cfg.consistency_warmup_steps:
+            if recipe.warmup_steps:
                 # Warm-up: a young teacher's target is noise that the shared network also fits; start from the
                 # sample's OT velocity (what 1-NFE flow matching learns) and hand over to the teacher.
                 target_weight = self.consistency_target_weight()
                 v_target_c = torch.lerp(x1_c - x0_c, v_target_c, target_weight)
                 info["consistency_target_weight"] = target_weight
             cond_c = cond[cons]
-            if n_energy:
+            if cfg.uses_energy:
+                # The energy score's chunks: each observation of the part again, from `energy_draws` fresh noise
+                # draws at the query point (0, 1), drawn last so that the rest of the step is the same with the
+                # term or without it. Their student rows follow the part's in the one batched call.
+                n_energy = n_cons * recipe.energy_draws
+                repeat = torch.arange(n_cons, device=device).repeat_interleave(recipe.energy_draws)
+                x0_e = torch.randn((n_energy, *x1.shape[1:]), generator=gen, device=device, dtype=x1.dtype)
                 cond_c = torch.cat([cond_c, cond_c[repeat]])
-                if not energy_teacher:
-                    x_s = torch.cat([x_s, x0_e])
-                    t_s = torch.cat([t_s, torch.zeros(n_energy, device=device)])
-                    span = torch.cat([span, torch.ones(n_energy, device=device)])
+                x_s = torch.cat([x_s, x0_e])
+                t_s = torch.cat([t_s, torch.zeros(n_energy, device=device)])
+                span = torch.cat([span, torch.ones(n_energy, device=device)])
             inputs_x.append(x_s), inputs_t.append(t_s), inputs_dt.append(span), inputs_cond.append(cond_c)
 
         # 5. All student calls (t_a, t_b, t_s) as one batched DiTX call.
@@ -661,12 +575,9 @@ class OneStepFlowPolicy(PreTrainedPolicy):
 
         # 6. Losses (Eq. 12): L_RCAF + L_CFM + lambda_freq * alpha_curr * L_DTFC.
         if use_cfm:
-            negatives = {"negatives": cfg.cfm_negatives, "noise": x0_f}
-            loss_flow = losses.cfm_loss(
-                v_a, v_true_f, margin=cfg.cfm_margin, weight=cfg.cfm_weight, valid=valid_f, **negatives
-            )
+            loss_flow = losses.cfm_loss(v_a, v_true_f, margin=cfg.cfm_margin, weight=cfg.cfm_weight, valid=valid_f)
             with torch.no_grad():
-                l_pos, l_neg = losses.cfm_terms(v_a, v_true_f, valid=valid_f, **negatives)
+                l_pos, l_neg = losses.cfm_terms(v_a, v_true_f, valid=valid_f)
             info["cfm_l_neg_mean"] = l_neg.mean().item()
             info["cfm_hinge_active_frac"] = (l_neg < cfg.cfm_margin).float().mean().item()
         else:
@@ -674,7 +585,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         total = loss_flow
         info["loss_flow"] = loss_flow.item()
 
-        if cfg.use_dtfc:
+        if cfg.uses_dtfc:
             v_b = v_all[n_flow : 2 * n_flow]
             loss_dtfc = losses.dtfc_loss(
                 v_a, v_b, t_a, t_b, focal_alpha=cfg.focal_alpha, mask_sigma=cfg.mask_sigma, valid=valid_f
@@ -685,29 +596,18 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             info["dtfc_alpha_curr"] = alpha_curr
 
         if use_consistency:
-            v_s = v_all[n_flow * (2 if cfg.use_dtfc else 1) :]
+            v_s = v_all[n_flow * (2 if cfg.uses_dtfc else 1) :]
             if n_energy:
-                # One-step chunks x0 + 1 * v(x0, 0, 1), per observation, against the teacher's for the same draws
-                # or against the observation's demonstrated chunk.
-                shape = (n_cons, cfg.energy_draws, *x1.shape[1:])
+                # One-step chunks x0 + 1 * v(x0, 0, 1), per observation, against its demonstrated chunk.
+                shape = (n_cons, recipe.energy_draws, *x1.shape[1:])
                 student_chunks = (x0_e + v_s[n_cons:]).reshape(shape)
-                if energy_teacher:
-                    reference = (x0_e + v_target_c[n_cons:]).reshape(shape)
-                    v_target_c = v_target_c[:n_cons]
-                else:
-                    reference = x1[cons][:, None]
-                loss_energy = losses.energy_distance(
-                    student_chunks, reference, valid=valid[cons], power=cfg.energy_power
-                )
-                total = total + cfg.energy_weight * loss_energy
+                loss_energy = losses.energy_distance(student_chunks, x1[cons][:, None], valid=valid[cons])
+                total = total + recipe.energy_weight * loss_energy
                 info["loss_energy"] = loss_energy.item()
                 v_s = v_s[:n_cons]
-            if cfg.consistency_target == "meanflow":
-                loss_cons = losses.meanflow_loss(v_s, v_target_c, valid=valid[cons], power=cfg.meanflow_loss_power)
-            else:
-                loss_cons = losses.rcaf_loss(v_s, v_target_c, valid=valid[cons], distance=cfg.consistency_loss)
+            loss_cons = losses.rcaf_loss(v_s, v_target_c, valid=valid[cons], distance=recipe.consistency_loss)
             total = total + loss_cons
-            info[f"loss_{cfg.consistency_target}"] = loss_cons.item()
+            info[f"loss_{recipe.target}"] = loss_cons.item()
 
         low, high = losses.spectral_relative_error(v_a.detach(), v_true_f, valid=valid_f)
         info["spec_rel_err_low"] = low.item()

@@ -21,7 +21,7 @@ from .configuration_onestep_flow import OneStepFlowConfig
 ARCHITECTURE_FIELDS = (
     "n_obs_steps", "horizon", "dim_model", "n_layers", "n_heads", "mlp_ratio", "timestep_embed_dim",
     "vision_backbone", "use_group_norm", "use_separate_rgb_encoder_per_camera", "crop_shape",
-    "point_cloud_encoder", "point_cloud_num_points", "use_point_cloud_color", "point_cloud_hidden_dims",
+    "point_cloud_num_points", "use_point_cloud_color", "point_cloud_hidden_dims",
 )
 
 
@@ -58,8 +58,7 @@ def load_teacher_config(path: str | Path, student: OneStepFlowConfig) -> OneStep
     if kind != "onestep_flow":
         raise ValueError(
             f"OneStepFlowConfig.teacher_path: {config_file} is a {kind!r} checkpoint; the teacher must be an "
-            "onestep_flow checkpoint (for example one trained with --policy.use_rcaf=false --policy.use_dtfc=false "
-            "--policy.use_cfm=false, plain flow matching)."
+            "onestep_flow checkpoint (for example one trained with --policy.objective=flow_matching)."
         )
     teacher = OneStepFlowConfig.from_pretrained(path)
     differ = [
@@ -74,20 +73,19 @@ def load_teacher_config(path: str | Path, student: OneStepFlowConfig) -> OneStep
             f"OneStepFlowConfig.teacher_path={str(path)!r} does not match the student: " + "; ".join(differ)
             + ". Train the student with the teacher's architecture and on the teacher's dataset."
         )
-    if not teacher.use_rcaf and (queries := student.span_queries()):
+    if not teacher.uses_consistency and (queries := student.span_queries()):
         raise ValueError(
             f"OneStepFlowConfig.teacher_path={str(path)!r} is a flow-matching checkpoint (use_rcaf=False), which "
-            f"never learnt span-conditioned velocities, but the student's target queries them: {', '.join(queries)}. "
-            "Use the distillation recipe: --policy.rcaf_anchor=model --policy.rcaf_form=direct "
-            "--policy.rcaf_tail=instantaneous --policy.recursive_steps=9."
+            f"never learnt span-conditioned velocities, but the student's objective={student.objective!r} queries "
+            f"them: {', '.join(queries)}. Use --policy.objective=default, whose target queries the teacher at "
+            "dt = 0 only."
         )
     return teacher
 
 
 def teacher_state(path: str | Path, teacher: OneStepFlowConfig) -> dict[str, Tensor]:
-    """The weights the teacher acts with (its EMA's when it acts with the EMA, unless the checkpoint is past
-    its `teacher_freeze_step`, whose frozen EMA is not what it acts with), keyed as in `OneStepFlowModel`'s
-    state dict."""
+    """The weights the teacher acts with (its EMA's when it acts with the EMA), keyed as in
+    `OneStepFlowModel`'s state dict."""
     from safetensors.torch import load_file
 
     model_file = Path(path) / "model.safetensors"
@@ -95,9 +93,7 @@ def teacher_state(path: str | Path, teacher: OneStepFlowConfig) -> dict[str, Ten
         state = load_file(str(model_file), device="cpu")
     except Exception as err:  # truncated or corrupt
         raise ValueError(f"OneStepFlowConfig.teacher_path: could not read {model_file}: {err}") from None
-    step = state.get("optimizer_step")
-    frozen = step is not None and teacher.teacher_frozen_at(int(step))
-    prefix = "ema_model." if teacher.use_ema_for_inference and not frozen else "model."
+    prefix = "ema_model." if teacher.use_ema_for_inference else "model."
     weights = {k.removeprefix(prefix): v for k, v in state.items() if k.startswith(prefix)}
     if not weights:
         raise ValueError(f"OneStepFlowConfig.teacher_path: {model_file} holds no '{prefix}*' weights.")

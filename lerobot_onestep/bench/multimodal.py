@@ -206,7 +206,12 @@ def make_figures(
         bench_dirs = [bench_dirs]
     bench_dirs, out_dir = [Path(b) for b in bench_dirs], Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    rows = [row for b in bench_dirs for row in _runs(json.loads((b / "results.json").read_text()), task)]
+    # Results name checkpoints relative to their bench folder (absolute in results of earlier versions).
+    rows = [
+        {**row, "checkpoint": b / row["checkpoint"]}
+        for b in bench_dirs
+        for row in _runs(json.loads((b / "results.json").read_text()), task)
+    ]
     if not rows:
         raise ValueError(f"No results for task {task!r} in {[str(b) for b in bench_dirs]}.")
     bench_dir = bench_dirs[0]  # its demonstrations give the observations of the flow and spectrum figures

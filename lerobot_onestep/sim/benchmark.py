@@ -119,13 +119,28 @@ def _fresh_dir(path: Path, keep: bool = False) -> Path | None:
     return kept
 
 
+def relative_to(path: str | Path, out: str | Path) -> str:
+    """`path` relative to the run's `out` folder when it lies inside it (results JSON name no machine's
+    absolute paths), else unchanged."""
+    try:
+        return str(Path(path).absolute().relative_to(Path(out).absolute()))
+    except ValueError:
+        return str(path)
+
+
+def relative_flag(flag: str, out: str | Path) -> str:
+    """A lerobot-train flag with a path value (`--policy.teacher_path=...`) given relative to `out`."""
+    key, eq, value = flag.partition("=")
+    return f"{key}={relative_to(value, out)}" if eq and key == "--policy.teacher_path" else flag
+
+
 def run_demo(
     out: str | Path,
     *,
     steps: int,
     episodes_train: int,
     episodes_eval: int,
-    batch_size: int = 64,
+    batch_size: int = 32,
     episode_length: int = 200,
     nfe: Sequence[int] = (1, 10),
     task: str = "reach-v3",
@@ -193,7 +208,7 @@ def run_demo(
             checkpoint, task, episodes_eval, seed_start, num_inference_steps=n, episode_length=episode_length
         )
         timings[f"eval_{n}nfe_s"] = time.perf_counter() - t
-        rows.append({"method": f"onestep_flow@{n}", **result})
+        rows.append({"method": f"onestep_flow@{n}", **result, "checkpoint": relative_to(checkpoint, out)})
     timings["total_s"] = time.perf_counter() - start
 
     print("\n" + markdown_table(rows) + "\n")
@@ -205,7 +220,7 @@ def run_demo(
         "demo_seeds": read_demo_info(data_root)["seeds"],
         "episode_length": episode_length,
         "train_flags": list(flags),
-        "checkpoint": str(checkpoint),
+        "checkpoint": relative_to(checkpoint, out),
         "timings": timings,
     }
     title = f"onestep_flow on {task} ({steps} steps, {episodes_train} demos)"
@@ -222,17 +237,17 @@ def run_success_benchmark(
     steps: int,
     episodes: int,
     demos: int,
-    batch_size: int = 64,
+    batch_size: int = 32,
     episode_length: int | None = None,
     seed_start: int = DEFAULT_EVAL_SEED_START,
     eval_threads: int = 1,
-    size: str = "cpu",
+    size: str = "bench",
     obs_type: str = "state",
     image_size: int = 84,
     num_points: int = 512,
     extra_flags: Sequence[str] = (),
     resume: bool = False,
-    eval_batch_size: int = 1,
+    eval_batch_size: int = 10,
     eval_at: Sequence[int] | None = None,
     final_only: Sequence[str] = (),
     seeds: Sequence[int] = (DEFAULT_TRAIN_SEED,),
@@ -394,7 +409,9 @@ def run_success_benchmark(
                         device=device,
                     )
                     rows.append({
-                        "method": method.name, "step": step, "seed": seed, "train_flags": list(spec["flags"]), **result
+                        "method": method.name, "step": step, "seed": seed,
+                        "train_flags": [relative_flag(flag, out) for flag in spec["flags"]],
+                        **result, "checkpoint": relative_to(result["checkpoint"], out),
                     })
                     write_report(rows, out, meta, title=f"Success rates ({steps} steps, {demos} demos)")
                     print(markdown_table(rows[-1:]).splitlines()[-1], flush=True)

@@ -5,17 +5,9 @@ Kept free of heavy imports so that the CLI can list and validate methods instant
 
 from __future__ import annotations
 
-import math
 import re
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
-from ..configuration_onestep_flow import (
-    DISTILL_L1_OBJECTIVE,
-    DISTILL_OBJECTIVE,
-    FLOWMAP_OBJECTIVE,
-    MEANFLOW_OBJECTIVE,
-    PAPER_OBJECTIVE,
-)
 from .train import CPU_MODEL_FLAGS
 
 # Model sizes of a benchmark: onestep_flow's DiTX and a LeRobot diffusion U-Net of about the same
@@ -41,18 +33,11 @@ def policy_flags(fields: dict) -> tuple[str, ...]:
     return tuple(f"--policy.{key}={value}" for key, value in fields.items())
 
 
-# The named recipes of the config module, as flags, so that each row keeps its meaning whatever the defaults:
-# the paper's RCAF target, loss and cosine schedule (`PAPER_OBJECTIVE`); the flow-map and distillation
-# recipes (`FLOWMAP_OBJECTIVE`; `DISTILL_OBJECTIVE`, whose rows build its flags with their suffixes);
-# MeanFlow's target (`MEANFLOW_OBJECTIVE`); the default of 2026-12-17 to 2026-12-23 without the energy term
-# (`DISTILL_L1_OBJECTIVE`), on which the freeze methods were measured. All but the first train on the config's
-# schedule.
-PAPER_RCAF_FLAGS = policy_flags(PAPER_OBJECTIVE)
-FLOWMAP_RCAF_FLAGS = policy_flags(FLOWMAP_OBJECTIVE)
-DISTILL_L1_FLAGS = policy_flags(DISTILL_L1_OBJECTIVE)
-# All three switches off: plain conditional flow matching over the whole batch (paper Eq. 3).
-PLAIN_FM_FLAGS = ("--policy.use_rcaf=false", "--policy.use_dtfc=false", "--policy.use_cfm=false")
-ABLATION_SWITCHES = {"+rcaf": "use_rcaf", "+dtfc": "use_dtfc", "+cfm": "use_cfm"}
+# The objectives of `OneStepFlowConfig.objective` other than the default, as the flag that names each.
+PAPER_FLAGS = ("--policy.objective=paper",)
+PLAIN_FM_FLAGS = ("--policy.objective=flow_matching",)
+# ManiFlow's target as ManiFlow trains it: without the paper's DTFC and CFM terms.
+MANIFLOW_FLAGS = ("--policy.objective=maniflow", "--policy.use_dtfc=false", "--policy.use_cfm=false")
 # LeRobot's Diffusion Policy with a U-Net small enough for a CPU, sampled with DDIM, and onestep_flow's
 # chunking (LeRobot 0.6.1 defaults to horizon 64 / 32 executed actions).
 DIFFUSION_FLAGS = (
@@ -64,13 +49,12 @@ DIFFUSION_FLAGS = (
     "--policy.num_inference_steps=10",
     "--policy.push_to_hub=false",
 )
-# LeRobot's diffusion policy sized to succeed rather than to match onestep_flow ("diffusion_winW_*",
-# U-Net down_dims W/2W/4W, W = 128 unless named; 16.6M parameters at 128): 128/256/512 reached 25% on push-v3 after 1,000 steps at
-# batch 64 in an earlier measurement (issue 15). LeRobot's diffusion config leaves the environment state
+# LeRobot's diffusion policy sized to succeed rather than to match onestep_flow (U-Net down_dims 128/256/512,
+# 16.6M parameters), which reached 25% on push-v3 after 1,000 steps at batch 64 where the matched one did not. LeRobot's diffusion config leaves the environment state
 # (FeatureType.ENV) unnormalised; onestep_flow min-max scales it, so this baseline does too. The
 # training loss does not depend on the noise scheduler (DDPM and DDIM add noise alike), but the
 # scheduler type is a config field that evaluation does not override: DDIM and DDPM are one run each.
-DIFFUSION_WIN_WIDTH = 128
+DIFFUSION_WIN_DOWN_DIMS = "--policy.down_dims=[128,256,512]"
 DIFFUSION_WIN_BASE_FLAGS = (
     "--policy.type=diffusion",
     "--policy.horizon=16",
@@ -87,8 +71,13 @@ DIFFUSION_SCHEDULERS = {"ddim": ("DDIM", 10), "ddpm": ("DDPM", 100)}
 # "act_default" keeps ACT's own 100 / 100. Its environment state is normalised like its state (mean/std;
 # LeRobot's ACT config leaves FeatureType.ENV unnormalised), and its ResNet (built only with cameras) is
 # trained from scratch like the other methods' instead of downloading ImageNet weights.
+# ACT trains at a constant learning rate; LeRobot's 1e-5 is for 100k-step runs, and the benchmark's runs of
+# 1,000 to 10,000 steps use ten times that (the backbone's too, for cameras), which beat 1e-5 and 1e-3 there.
+ACT_LR = 1e-4
 ACT_FLAGS = (
     "--policy.type=act",
+    f"--policy.optimizer_lr={ACT_LR}",
+    f"--policy.optimizer_lr_backbone={ACT_LR}",
     "--policy.normalization_mapping={VISUAL: MEAN_STD, STATE: MEAN_STD, ENV: MEAN_STD, ACTION: MEAN_STD}",
     "--policy.pretrained_backbone_weights=null",
     "--policy.push_to_hub=false",
@@ -111,46 +100,20 @@ def act_width_flags(dim_model: int) -> tuple[str, str]:
 
 ACT_SIZES = {"cpu": act_width_flags(208), "bench": act_width_flags(104), "curve": act_width_flags(40)}
 
-# Below this many steps a run counts as a CPU budget (see `short_run_flags`).
-SHORT_RUN_STEPS = 20_000
-SHORT_RUN_LR = 2e-4
-# ACT trains at a constant learning rate (no schedule, no warm-up), 1e-5 by default for LeRobot's 100k-step
-# runs; a short run uses ten times that, below onestep_flow's SHORT_RUN_LR, which it reaches after a warm-up.
-ACT_SHORT_RUN_LR = 1e-4
-# The ':' options of a method name: config fields set at evaluation only (one run, acted on several ways).
-ACTING_OPTIONS = {
-    "ema": ("use_ema_for_inference", True),
-    "student": ("use_ema_for_inference", False),
-    "episode": ("episode_noise", True),
+METHODS = {
+    "onestep_flow": "the default objective, 1 NFE",
+    "onestep_flow_paper": "the paper's objective and schedule (--policy.objective=paper), 1 NFE",
+    "onestep_flow_2stage": "two-stage distillation from the task's fm run (trained first) as frozen teacher",
+    "fmN": "plain flow matching (--policy.objective=flow_matching), N Euler steps: fm10, fm1",
+    "maniflow": "ManiFlow's consistency target, 1 NFE",
+    "act": "LeRobot's ACT at onestep_flow's size and chunking (16 / 8)",
+    "act_default": "ACT with its own chunking (100 / 100)",
+    "diffusion_ddimN": "LeRobot's diffusion matched to onestep_flow's size, N DDIM steps",
+    "diffusion_win_ddimN": "LeRobot's diffusion sized to succeed (U-Net 128/256/512), N DDIM steps",
+    "diffusion_win_ddpmN": "the same run sampled with N DDPM steps",
 }
-METHOD_HELP = (
-    "onestep_flow (the config's defaults, 1 NFE: DEFAULT_OBJECTIVE, since 2026-12-23 the distillation recipe with "
-    "absolute error, a 500-step warm-up and the energy score of 8 one-step draws against the demonstrated chunk; "
-    "from 2026-12-17 the same without the energy term, onestep_flow_distill_w500_l1; the paper's objective "
-    "before), onestep_flow_paper (the paper's objective and schedule, "
-    "whatever the defaults), "
-    "onestep_flow_flowmap (model anchor, direct form, query coverage), onestep_flow_distill (the same with an "
-    "instantaneous 9-step tail: distills the flow part's 10-step Euler sampler; onestep_flow_distill_qNN puts "
-    "NN% of the consistency part at the query point instead of 25%; _wNNN warms its target up from x1 - x0 over "
-    "NNN steps, --policy.consistency_warmup_steps; _l1 regresses it with absolute error, --policy.consistency_loss=l1), onestep_flow_2stage (two-stage "
-    "distillation: the distillation recipe with the task's finished fm run, trained first for --steps steps, as "
-    "its frozen teacher and initial weights; its steps count the student's only; it takes onestep_flow_distill's "
-    "_qNN / _wNNN / _l1 suffixes, e.g. onestep_flow_2stage_w500_l1 for the default's objective less the energy "
-    "term), onestep_flow_freezeNN (two-stage "
-    "distillation in one run: onestep_flow_distill_w500_l1's objective with --policy.teacher_freeze_step at NN% of --steps, flow matching before it, "
-    "the frozen EMA as the teacher after it, acting with the student's weights), onestep_flow_meanflow (MeanFlow's "
-    "average-velocity target, the EMA teacher's instantaneous velocity, query coverage; onestep_flow_meanflow_data "
-    "with the sample's x1 - x0 instead, as MeanFlow and MP1), fmN (plain flow matching at N NFE, e.g. fm10, fm1), maniflow (ManiFlow's "
-    "consistency target, 1 NFE), +rcaf / +dtfc / +cfm (plain FM plus one of the paper's terms, 1 NFE), -rcaf / "
-    "-dtfc / -cfm (the paper's objective less one switch, 1 NFE), diffusion_ddimN "
-    "(LeRobot diffusion matched to onestep_flow's size, N DDIM steps: the latency baseline), diffusion_win_ddimN / "
-    "diffusion_win_ddpmN (LeRobot diffusion sized to succeed, U-Net 128/256/512, N DDIM or DDPM steps; "
-    "diffusion_winW_* for W/2W/4W), act (LeRobot ACT at onestep_flow's size and chunking 16/8, one forward "
-    "pass), act_default (the same with ACT's chunking 100/100); append @N to evaluate at N NFE instead; ~S (onestep_flow methods) evaluates the same run with its acting noise scaled by S "
-    "(noise_scale, e.g. onestep_flow~0 acts deterministically), before any @N; :student (onestep_flow methods) "
-    "evaluates the same run acting with the student's weights instead of the EMA's (use_ema_for_inference=false; "
-    ":ema the EMA's), :episode with one noise draw per episode (episode_noise=true); ':' parts combine "
-    "(onestep_flow:student:episode), before any ~S"
+METHOD_HELP = "; ".join(f"{name}: {text}" for name, text in METHODS.items()) + (
+    "; append @N to evaluate an onestep_flow or diffusion method at N NFE"
 )
 
 
@@ -169,8 +132,6 @@ class Method:
     eval_config: tuple[tuple[str, object], ...] = ()
     # The method whose run's finished checkpoint is this run's frozen teacher (`--policy.teacher_path`).
     teacher: str | None = None
-    # The share of the run's steps before its EMA freezes into the teacher (`--policy.teacher_freeze_step`).
-    freeze_fraction: float | None = None
 
     @property
     def policy_type(self) -> str | None:
@@ -181,111 +142,40 @@ class Method:
         return None
 
 
-def resolve_method(name: str, size: str = "cpu") -> Method:
-    """The `Method` a benchmark method name stands for (see METHOD_HELP), at model size `size` (SIZES)."""
+def resolve_method(name: str, size: str = "bench") -> Method:
+    """The `Method` a benchmark method name stands for (see METHODS), at model size `size` (SIZES)."""
     if size not in SIZES:
         raise ValueError(f"Unknown model size {size!r}; expected one of {sorted(SIZES)}.")
     base, at, nfe_text = name.strip().partition("@")
-    base, tilde, scale_text = base.partition("~")
-    base, colon, options_text = base.partition(":")
-    options = options_text.split(":") if colon else []
+    if at and not nfe_text.isdigit():
+        raise ValueError(f"Method {name!r}: the part after '@' must be a number of inference steps.")
     unsized: tuple[str, ...] = ()  # flags that stay the same at every size
     eval_config: tuple[tuple[str, object], ...] = ()
     teacher = None
-    freeze_fraction = None
-    if at and not nfe_text.isdigit():
-        raise ValueError(f"Method {name!r}: the part after '@' must be a number of inference steps.")
-    if tilde:
-        try:
-            noise_scale = float(scale_text)
-        except ValueError:
-            noise_scale = float("nan")
-        if not (math.isfinite(noise_scale) and noise_scale >= 0):
-            raise ValueError(f"Method {name!r}: the part after '~' must be a noise scale >= 0 (noise_scale); got {scale_text!r}.")
-    for option in options:
-        if option not in ACTING_OPTIONS:
-            raise ValueError(
-                f"Method {name!r}: each ':' part names how the run acts, one of {sorted(ACTING_OPTIONS)}; "
-                f"got {option!r}."
-            )
-    fields = [ACTING_OPTIONS[option][0] for option in options]
-    if len(set(fields)) < len(fields):
-        raise ValueError(f"Method {name!r}: the ':' parts {options} set the same field twice.")
     if base == "onestep_flow":
         run, flags, nfe = "onestep_flow", ONESTEP_FLAGS, 1
     elif base == "onestep_flow_paper":
-        run, flags, nfe = "onestep_flow_paper", (*ONESTEP_FLAGS, *PAPER_RCAF_FLAGS), 1
-    elif base == "onestep_flow_flowmap":
-        run, flags, nfe = "onestep_flow_flowmap", (*ONESTEP_FLAGS, *FLOWMAP_RCAF_FLAGS), 1
-    elif match := re.fullmatch(r"onestep_flow_(distill|2stage)(?:_q(\d+))?(?:_w(\d+))?(_l1)?", base):
-        # The suffixes override fields of the recipe (each keeps its place among the recipe's flags). The
-        # two-stage student trains the same recipe against the task's finished fm run as its frozen teacher.
-        recipe = dict(DISTILL_OBJECTIVE)
-        if match.group(2) is not None:
-            share = int(match.group(2))
-            if not 0 <= share <= 100:
-                raise ValueError(f"Method {name!r}: the query share _qNN is a percentage in [0, 100]; got {share}.")
-            recipe["rcaf_query_fraction"] = share / 100
-        if match.group(3) is not None:
-            recipe["consistency_warmup_steps"] = int(match.group(3))
-        if match.group(4):
-            recipe["consistency_loss"] = "l1"
-        run, flags, nfe = base, (*ONESTEP_FLAGS, *policy_flags(recipe)), 1
-        if match.group(1) == "2stage":
-            teacher = "fm10"
-    elif match := re.fullmatch(r"onestep_flow_freeze(\d+)", base):
-        percent = int(match.group(1))
-        if not 0 < percent < 100:
-            raise ValueError(f"Method {name!r}: the freeze point _freezeNN is a percentage of the run in (0, 100); got {percent}.")
-        run, flags, nfe, freeze_fraction = base, (*ONESTEP_FLAGS, *DISTILL_L1_FLAGS), 1, percent / 100
-    elif match := re.fullmatch(r"onestep_flow_meanflow(_data)?", base):
-        recipe = dict(MEANFLOW_OBJECTIVE)
-        if match.group(1):
-            recipe["meanflow_velocity"] = "data"
-        run, flags, nfe = base, (*ONESTEP_FLAGS, *policy_flags(recipe)), 1
+        run, flags, nfe = "onestep_flow_paper", (*ONESTEP_FLAGS, *PAPER_FLAGS), 1
+    elif base == "onestep_flow_2stage":
+        run, flags, nfe, teacher = "onestep_flow_2stage", ONESTEP_FLAGS, 1, "fm10"
     elif match := re.fullmatch(r"fm(\d+)", base):
         run, flags, nfe = "fm", (*ONESTEP_FLAGS, *PLAIN_FM_FLAGS), int(match.group(1))
     elif base == "maniflow":
-        run = "maniflow"
-        flags = (
-            *ONESTEP_FLAGS,
-            "--policy.consistency_target=maniflow",
-            "--policy.consistency_loss=l2",
-            "--policy.consistency_warmup_steps=0",
-            "--policy.use_dtfc=false",
-            "--policy.use_cfm=false",
-        )
-        nfe = 1
-    elif base in ABLATION_SWITCHES:
-        switch = ABLATION_SWITCHES[base]
-        run = f"fm{base}"
-        flags = (
-            *ONESTEP_FLAGS, *PAPER_RCAF_FLAGS, *(f for f in PLAIN_FM_FLAGS if switch not in f), f"--policy.{switch}=true"
-        )
-        nfe = 1
-    elif base.startswith("-") and "+" + base[1:] in ABLATION_SWITCHES:
-        switch = ABLATION_SWITCHES["+" + base[1:]]
-        run, flags, nfe = f"onestep_flow{base}", (*ONESTEP_FLAGS, *PAPER_RCAF_FLAGS, f"--policy.{switch}=false"), 1
+        run, flags, nfe = "maniflow", (*ONESTEP_FLAGS, *MANIFLOW_FLAGS), 1
     elif match := re.fullmatch(r"diffusion_ddim(\d+)", base):
         run, flags, nfe = "diffusion_ddim", DIFFUSION_FLAGS, int(match.group(1))
-    elif match := re.fullmatch(r"diffusion_win(\d*)_(ddim|ddpm)(\d+)", base):
-        width = int(match.group(1) or DIFFUSION_WIN_WIDTH)
-        if width < 8 or width % 8:
-            raise ValueError(
-                f"Method {name!r}: the U-Net base width must be a positive multiple of 8 (its GroupNorm's "
-                f"8 groups); got {width}."
-            )
-        scheduler, _ = DIFFUSION_SCHEDULERS[match.group(2)]
-        run = f"diffusion_win{width}"
+    elif match := re.fullmatch(r"diffusion_win_(ddim|ddpm)(\d+)", base):
+        scheduler, _ = DIFFUSION_SCHEDULERS[match.group(1)]
         saved_scheduler, saved_steps = DIFFUSION_SCHEDULERS["ddim"]
+        run = "diffusion_win128"
         flags = (
             *DIFFUSION_WIN_BASE_FLAGS,
             f"--policy.noise_scheduler_type={saved_scheduler}",
             f"--policy.num_inference_steps={saved_steps}",
         )
         eval_config = (("noise_scheduler_type", scheduler),)
-        unsized = (f"--policy.down_dims=[{width},{2 * width},{4 * width}]",)
-        nfe = int(match.group(3))
+        unsized = (DIFFUSION_WIN_DOWN_DIMS,)
+        nfe = int(match.group(2))
     elif base in ("act", "act_default"):
         run, flags, nfe = base, (*ACT_FLAGS, *(ACT_CHUNK_FLAGS if base == "act" else ())), 1
         unsized = ACT_SIZES[size]
@@ -298,19 +188,10 @@ def resolve_method(name: str, size: str = "cpu") -> Method:
         raise ValueError(f"Method {name!r}: the number of inference steps must be >= 1; got {nfe}.")
     if base in ("act", "act_default") and nfe != 1:
         raise ValueError(f"Method {name!r}: ACT decodes a chunk in one forward pass; expected 1 NFE, got {nfe}.")
-    method = Method(
+    return Method(
         name=name.strip(), run=run, train_flags=tuple(flags), num_inference_steps=nfe, eval_config=eval_config,
-        teacher=teacher, freeze_fraction=freeze_fraction,
+        teacher=teacher,
     )
-    if tilde:
-        if method.policy_type != "onestep_flow":
-            raise ValueError(f"Method {name!r}: '~' sets onestep_flow's noise_scale; {base!r} is not an onestep_flow method.")
-        method = replace(method, eval_config=(*method.eval_config, ("noise_scale", noise_scale)))
-    if colon:
-        if method.policy_type != "onestep_flow":
-            raise ValueError(f"Method {name!r}: ':' sets how onestep_flow acts; {base!r} is not an onestep_flow method.")
-        method = replace(method, eval_config=(*method.eval_config, *(ACTING_OPTIONS[o] for o in options)))
-    return method
 
 
 def _sized(flags: tuple[str, ...], size: str) -> tuple[str, ...]:
@@ -327,28 +208,16 @@ def _sized(flags: tuple[str, ...], size: str) -> tuple[str, ...]:
 
 
 def short_run_flags(method: Method, steps: int) -> tuple[str, ...]:
-    """Flags adapting a method's schedule to a CPU-budget run of `steps` steps.
+    """Flags fitting a method's schedule to a run of `steps` steps.
 
-    onestep_flow: DTFC's curriculum defaults to 20,000 steps, 20% of lerobot-train's default run as in
-    the paper; a short run keeps the paper's 20% instead of never leaving the curriculum. Runs shorter
-    than SHORT_RUN_STEPS also use a peak learning rate of SHORT_RUN_LR instead of the paper's 5e-5,
-    which is tuned for 100k+ steps: on reach-v3 with 30 demos and 1000 steps it took 1-NFE success
-    from 0.84 to 0.94 (50 episodes each). (Its LR schedule is scaled to the run by LeRobot already.)
-    diffusion: LeRobot's 500 warm-up steps are capped at 5% of the run; its learning rate is kept.
-    act: runs shorter than SHORT_RUN_STEPS use ACT_SHORT_RUN_LR (the backbone's too, for cameras).
-    A method with a `freeze_fraction` gets its `teacher_freeze_step` as that share of `steps` (at least 1).
+    onestep_flow: DTFC's curriculum defaults to 20,000 steps, 20% of lerobot-train's default run as in the
+    paper; a run of another length keeps the paper's 20%. (LeRobot scales the learning-rate schedule itself.)
+    diffusion: LeRobot's 500 warm-up steps are capped at 5% of the run.
     """
     if method.policy_type == "onestep_flow":
-        flags = [f"--policy.freq_warmup_steps={steps // 5}"]
-        if steps < SHORT_RUN_STEPS:
-            flags.append(f"--policy.optimizer_lr={SHORT_RUN_LR}")
-        if method.freeze_fraction is not None:
-            flags.append(f"--policy.teacher_freeze_step={max(1, round(steps * method.freeze_fraction))}")
-        return tuple(flags)
+        return (f"--policy.freq_warmup_steps={steps // 5}",)
     if method.policy_type == "diffusion":
         return (f"--policy.scheduler_warmup_steps={min(500, steps // 20)}",)
-    if method.policy_type == "act" and steps < SHORT_RUN_STEPS:
-        return (f"--policy.optimizer_lr={ACT_SHORT_RUN_LR}", f"--policy.optimizer_lr_backbone={ACT_SHORT_RUN_LR}")
     return ()
 
 
