@@ -12,8 +12,9 @@ from conftest import lerobot_cli, run_cli
 
 from lerobot_onestep.cli import build_parser, main
 from lerobot_onestep.sim.methods import (
-    ACT_SHORT_RUN_LR,
+    ACT_LR,
     ACT_SIZES,
+    METHODS,
     PLAIN_FM_FLAGS,
     SIZES,
     resolve_method,
@@ -34,18 +35,16 @@ def test_methods_map_to_lerobot_train_flags_and_nfe():
     assert (fm10.num_inference_steps, fm1.num_inference_steps) == (10, 1)
     assert set(PLAIN_FM_FLAGS) <= set(fm10.train_flags)
 
+    # The default carries no objective flag and no learning rate: the config's defaults are the recipe.
     onestep = resolve_method("onestep_flow")
-    assert onestep.num_inference_steps == 1 and not any("use_" in f for f in onestep.train_flags)
+    assert onestep.num_inference_steps == 1
+    assert not any(f.startswith(("--policy.use_", "--policy.objective", "--policy.optimizer_lr")) for f in onestep.train_flags)
 
     maniflow = resolve_method("maniflow")
-    assert {"--policy.consistency_target=maniflow", "--policy.use_dtfc=false", "--policy.use_cfm=false"} <= set(
+    assert {"--policy.objective=maniflow", "--policy.use_dtfc=false", "--policy.use_cfm=false"} <= set(
         maniflow.train_flags
     )
-
-    plus_dtfc = resolve_method("+dtfc")
-    assert "--policy.use_dtfc=true" in plus_dtfc.train_flags
-    assert {"--policy.use_rcaf=false", "--policy.use_cfm=false"} <= set(plus_dtfc.train_flags)
-    assert "--policy.use_dtfc=false" not in plus_dtfc.train_flags
+    assert "--policy.objective=paper" in resolve_method("onestep_flow_paper").train_flags
 
     ddim = resolve_method("diffusion_ddim10")
     assert "--policy.type=diffusion" in ddim.train_flags and ddim.num_inference_steps == 10
@@ -54,13 +53,36 @@ def test_methods_map_to_lerobot_train_flags_and_nfe():
     )
     assert resolve_method("onestep_flow@4").num_inference_steps == 4
 
-    minus_cfm = resolve_method("-cfm")
-    assert minus_cfm.run == "onestep_flow-cfm" and minus_cfm.num_inference_steps == 1
-    assert [f for f in minus_cfm.train_flags if "use_" in f] == ["--policy.use_cfm=false"]
+
+def test_the_bench_offers_ten_methods_and_refuses_the_removed_grammar():
+    assert len(METHODS) <= 10
+    for name in METHODS:
+        resolve_method(name.replace("N", "10"))
+    for removed in ("onestep_flow_distill_w500_l1", "onestep_flow_freeze50", "onestep_flow_meanflow", "+dtfc", "-cfm",
+                    "onestep_flow~0", "onestep_flow:student", "diffusion_win64_ddim10", "onestep_flow_flowmap"):
+        with pytest.raises(ValueError, match="Unknown benchmark method"):
+            resolve_method(removed)
+
+
+def test_bench_success_help_fits_one_screen_and_carries_no_history(capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "100")
+    with pytest.raises(SystemExit):
+        main(["bench", "success", "--help"])
+    text = capsys.readouterr().out
+    assert len(text.splitlines()) <= 60, len(text.splitlines())
+    assert "2026" not in text and "since" not in text
+    for name in METHODS:
+        assert name in text
+
+
+def test_bench_success_defaults_are_the_headline_harness():
+    args = build_parser().parse_args(["bench", "success"])
+    assert (args.size, args.batch_size, args.eval_batch_size, args.episodes, args.demos) == ("bench", 32, 10, 50, 30)
+    assert (args.steps, args.methods, args.seeds, args.tasks) == (3000, "onestep_flow,act", "1000", ["push-v3"])
 
 
 def test_sizes_swap_the_model_flags_and_keep_the_rest():
-    cpu, bench = resolve_method("maniflow"), resolve_method("maniflow", "bench")
+    cpu, bench = resolve_method("maniflow", "cpu"), resolve_method("maniflow")
     assert "--policy.dim_model=256" in cpu.train_flags and "--policy.dim_model=128" in bench.train_flags
     assert [f for f in cpu.train_flags if "dim_model" not in f] == [f for f in bench.train_flags if "dim_model" not in f]
     assert "--policy.down_dims=[40,80,160]" in resolve_method("diffusion_ddim10", "bench").train_flags
@@ -68,65 +90,18 @@ def test_sizes_swap_the_model_flags_and_keep_the_rest():
         resolve_method("fm1", "huge")
 
 
-def test_paper_and_flowmap_recipes_name_their_rcaf_target_and_parse_into_configs():
-    paper, flowmap = resolve_method("onestep_flow_paper", "curve"), resolve_method("onestep_flow_flowmap", "curve")
-    assert paper.run != flowmap.run and paper.policy_type == flowmap.policy_type == "onestep_flow"
-    assert {"--policy.n_layers=2", "--policy.dim_model=64"} <= set(paper.train_flags)
-
-    config = policy_config
-
-    assert (config(paper).rcaf_anchor, config(paper).rcaf_form, config(paper).rcaf_query_fraction) == (
-        "data", "residual", 0.0
-    )
-    assert (config(flowmap).rcaf_anchor, config(flowmap).rcaf_form, config(flowmap).rcaf_query_fraction) == (
-        "model", "direct", 0.25
-    )
-    distill = resolve_method("onestep_flow_distill", "curve")
-    assert distill.run not in (paper.run, flowmap.run) and distill.num_inference_steps == 1
-    assert {"--policy.rcaf_tail=instantaneous", "--policy.recursive_steps=9"} <= set(distill.train_flags)
-    assert (config(distill).rcaf_anchor, config(distill).rcaf_form, config(distill).rcaf_tail) == (
-        "model", "direct", "instantaneous"
-    )
-    all_at_query = resolve_method("onestep_flow_distill_q100", "curve")
-    assert all_at_query.run == "onestep_flow_distill_q100"
-    assert config(all_at_query).rcaf_query_fraction == 1.0 and config(distill).rcaf_query_fraction == 0.25
-    with pytest.raises(ValueError, match="percentage"):
-        resolve_method("onestep_flow_distill_q150")
-    warm = resolve_method("onestep_flow_distill_w500", "curve")
-    assert warm.run == "onestep_flow_distill_w500" and config(warm).consistency_warmup_steps == 500
-    assert config(distill).consistency_warmup_steps == 0
-    both = config(resolve_method("onestep_flow_distill_q50_w200", "curve"))
-    assert (both.rcaf_query_fraction, both.consistency_warmup_steps) == (0.5, 200)
-    absolute = resolve_method("onestep_flow_distill_w500_l1", "curve")
-    assert absolute.run == "onestep_flow_distill_w500_l1"
-    assert (config(absolute).consistency_loss, config(absolute).consistency_warmup_steps) == ("l1", 500)
-    assert config(distill).consistency_loss == "l2"
-    # Each suffix overrides its field in place: every field is set once.
-    for method in ("onestep_flow_distill_q50_w200_l1", "onestep_flow_meanflow_data", "onestep_flow_paper", "maniflow"):
-        keys = [flag.partition("=")[0] for flag in resolve_method(method, "curve").train_flags]
-        assert len(keys) == len(set(keys)), method
+def test_paper_recipe_parses_into_the_papers_objective():
+    paper = policy_config(resolve_method("onestep_flow_paper", "curve"))
+    assert paper.objective == "paper" and paper.recipe.anchor == "data" and paper.tail_steps == 2
+    default = policy_config(resolve_method("onestep_flow", "curve"))
+    assert default.objective == "default" and default.peak_lr == 5e-4  # 64 wide: the size rule
 
 
-def test_meanflow_methods_name_their_target_and_parse_into_configs():
-    config = policy_config
-
-    meanflow, data = resolve_method("onestep_flow_meanflow", "bench"), resolve_method("onestep_flow_meanflow_data")
-    assert meanflow.run == "onestep_flow_meanflow" and data.run == "onestep_flow_meanflow_data"
-    assert meanflow.num_inference_steps == data.num_inference_steps == 1 and meanflow.policy_type == "onestep_flow"
-    assert "--policy.dim_model=128" in meanflow.train_flags
-    assert (config(meanflow).consistency_target, config(meanflow).meanflow_velocity) == ("meanflow", "model")
-    assert (config(data).consistency_target, config(data).meanflow_velocity) == ("meanflow", "data")
-    assert config(meanflow).rcaf_query_fraction == 0.25 and config(meanflow).meanflow_loss_power == 1.0
-    assert resolve_method("onestep_flow_meanflow@10").num_inference_steps == 10
-    with pytest.raises(ValueError, match="Unknown benchmark method"):
-        resolve_method("onestep_flow_meanflow_teacher")
-
-
-def test_short_runs_scale_the_dtfc_curriculum_and_raise_the_learning_rate():
-    flags = short_run_flags(resolve_method("fm1"), 1000)
-    assert flags == ("--policy.freq_warmup_steps=200", "--policy.optimizer_lr=0.0002")
+def test_runs_scale_the_dtfc_curriculum_and_inject_no_learning_rate():
+    assert short_run_flags(resolve_method("fm1"), 1000) == ("--policy.freq_warmup_steps=200",)
     assert short_run_flags(resolve_method("onestep_flow"), 100_000) == ("--policy.freq_warmup_steps=20000",)
     assert short_run_flags(resolve_method("diffusion_ddim10"), 1000) == ("--policy.scheduler_warmup_steps=50",)
+    assert short_run_flags(resolve_method("act"), 1000) == ()
 
 
 def policy_config(method):
@@ -168,10 +143,8 @@ def test_act_methods_take_onestep_flows_chunking_or_acts_own_and_one_nfe():
     assert policy_config(resolve_method("act", "curve")).dim_model == 40
     with pytest.raises(ValueError, match="one forward pass"):
         resolve_method("act@10")
-    assert short_run_flags(act, 1000) == (
-        f"--policy.optimizer_lr={ACT_SHORT_RUN_LR}", f"--policy.optimizer_lr_backbone={ACT_SHORT_RUN_LR}"
-    )
-    assert short_run_flags(act, 100_000) == ()
+    # ACT's tuned constant rate is part of the method, at every run length.
+    assert (config.optimizer_lr, config.optimizer_lr_backbone) == (ACT_LR, ACT_LR) == (1e-4, 1e-4)
 
 
 @pytest.mark.parametrize("size", sorted(SIZES))
@@ -205,16 +178,13 @@ def test_winning_diffusion_keeps_its_unet_at_every_size_and_names_its_sampler():
         assert (config.horizon, config.n_action_steps, config.n_obs_steps) == (16, 8, 2)
         assert config.normalization_mapping["ENV"] == NormalizationMode.MIN_MAX  # as onestep_flow's
         assert not config.push_to_hub
-    assert policy_config(resolve_method("diffusion_win64_ddpm100")).down_dims == (64, 128, 256)
     # The matched-size latency baseline is unchanged.
     assert "--policy.down_dims=[40,80,160]" in resolve_method("diffusion_ddim10", "bench").train_flags
     assert short_run_flags(ddim, 1000) == ("--policy.scheduler_warmup_steps=50",)
-    with pytest.raises(ValueError, match="multiple of 8"):
-        resolve_method("diffusion_win12_ddim10")
 
 
 @pytest.mark.parametrize(("name", "scheduler_class", "unet_calls"), [
-    ("diffusion_win16_ddim10", "DDIMScheduler", 10), ("diffusion_win16_ddpm100", "DDPMScheduler", 100)
+    ("diffusion_win_ddim10", "DDIMScheduler", 10), ("diffusion_win_ddpm100", "DDPMScheduler", 100)
 ])
 def test_winning_diffusion_samples_with_the_scheduler_and_steps_its_name_says(name, scheduler_class, unet_calls):
     """What evaluate_policy builds: the checkpoint's config with the method's NFE and scheduler set."""
@@ -242,7 +212,7 @@ def test_diffusion_training_loss_does_not_depend_on_the_sampler():
 
     losses = []
     for scheduler in ("DDIM", "DDPM"):
-        config = with_features(policy_config(resolve_method("diffusion_win16_ddim10")))
+        config = with_features(policy_config(resolve_method("diffusion_win_ddim10")))
         config.noise_scheduler_type = scheduler
         torch.manual_seed(0)
         policy = DiffusionPolicy(config)
@@ -268,7 +238,7 @@ def test_evaluation_refuses_act_more_than_its_one_forward_pass(tmp_path):
 def test_evaluation_refuses_a_config_override_the_checkpoint_does_not_have(tmp_path):
     from lerobot_onestep.sim.evaluate import evaluate_policy
 
-    with_features(policy_config(resolve_method("diffusion_win16_ddim10"))).save_pretrained(tmp_path)
+    with_features(policy_config(resolve_method("diffusion_win_ddim10"))).save_pretrained(tmp_path)
     with pytest.raises(ValueError, match="noise_sheduler_type"):
         evaluate_policy(tmp_path, "reach-v3", 1, config_overrides={"noise_sheduler_type": "DDPM"})
 
@@ -306,6 +276,11 @@ def test_bench_latency_delegates_to_the_latency_module(monkeypatch, tmp_path):
     assert calls == [{"quick": True, "json_path": str(tmp_path / "lat.json")}]
 
 
+# Wilson 95% bounds of k successes in n = 2 episodes, worked by hand with z = 1.96:
+# (k/n + z^2/2n -/+ z sqrt(k/n (1 - k/n) / n + z^2/4n^2)) / (1 + z^2/n).
+WILSON_95_OF_TWO = {0: (0.0, 0.65763), 1: (0.09453, 0.90547), 2: (0.34237, 1.0)}
+
+
 @pytest.mark.slow
 def test_demo_runs_end_to_end_and_lerobot_eval_accepts_the_env(tmp_path):
     out = tmp_path / "demo"
@@ -318,7 +293,7 @@ def test_demo_runs_end_to_end_and_lerobot_eval_accepts_the_env(tmp_path):
     assert [r["num_inference_steps"] for r in rows] == [1, 10]
     for row in rows:
         assert row["n_episodes"] == 2 and 0.0 <= row["success_rate"] <= 1.0
-        assert row["success_ci95"][0] <= row["success_rate"] <= row["success_ci95"][1]
+        assert row["success_ci95"] == pytest.approx(WILSON_95_OF_TWO[row["successes"]], abs=1e-4)
         assert row["median_chunk_latency_ms"] > 0
         assert not {e["seed"] for e in row["per_episode"]} & set(results["demo_seeds"])
     assert (out / "success.png").stat().st_size > 0
@@ -354,13 +329,13 @@ def test_bench_success_rejects_unknown_tasks_before_doing_work(capsys):
     assert "nope-task" in capsys.readouterr().err
 
 
-def tiny_point_mass_bench(tmp_path, name: str, methods: str, size: str) -> tuple:
+def tiny_point_mass_bench(tmp_path, name: str, methods: str, size: str, extra: tuple[str, ...] = ()) -> tuple:
     """`lerobot-onestep bench success` on the point mass at a tiny budget (3 steps, 2 episodes, 4 demos,
     batch 8); returns its output directory and its result rows."""
     out = tmp_path / name
     args = ["bench", "success", "--tasks", "pointmass-bimodal", "--methods", methods]
     args += ["--steps", "3", "--episodes", "2", "--demos", "4", "--batch-size", "8", "--size", size]
-    args += ["--out", str(out)]
+    args += ["--out", str(out), *extra]
     run_cli([lerobot_cli("lerobot-onestep"), *args], cwd=tmp_path)
     return out, json.loads((out / "results.json").read_text())["results"]
 
@@ -401,14 +376,16 @@ def test_act_trains_and_evaluates_through_the_benchmark(tmp_path):
 
 @pytest.mark.slow
 def test_winning_diffusion_trains_and_evaluates_with_both_samplers(tmp_path):
-    out, rows = tiny_point_mass_bench(tmp_path, "win", "diffusion_win16_ddim2,diffusion_win16_ddpm3", "curve")
+    # A narrow U-Net through --train-arg (a later flag wins), so the test stays quick.
+    small = ("--train-arg=--policy.down_dims=[16,32,64]",)
+    out, rows = tiny_point_mass_bench(tmp_path, "win", "diffusion_win_ddim2,diffusion_win_ddpm3", "curve", small)
     assert [(r["method"], r["num_inference_steps"]) for r in rows] == [
-        ("diffusion_win16_ddim2", 2), ("diffusion_win16_ddpm3", 3)
+        ("diffusion_win_ddim2", 2), ("diffusion_win_ddpm3", 3)
     ]
     # One training run, sampled with each scheduler.
-    assert sorted(p.name for p in (out / "train/pointmass-bimodal").iterdir() if p.is_dir()) == ["diffusion_win16"]
+    assert sorted(p.name for p in (out / "train/pointmass-bimodal").iterdir() if p.is_dir()) == ["diffusion_win128"]
     assert [r["config_overrides"] for r in rows] == [{"noise_scheduler_type": "DDIM"}, {"noise_scheduler_type": "DDPM"}]
-    path = out / "train/pointmass-bimodal/diffusion_win16/checkpoints/last/pretrained_model/config.json"
+    path = out / "train/pointmass-bimodal/diffusion_win128/checkpoints/last/pretrained_model/config.json"
     config = json.loads(path.read_text())
     assert config["noise_scheduler_type"] == "DDIM" and config["down_dims"] == [16, 32, 64]
     assert config["normalization_mapping"]["ENV"] == "MIN_MAX"
@@ -674,10 +651,7 @@ def test_two_stage_method_trains_its_fm_teacher_first_and_points_the_student_at_
                      ("onestep_flow_2stage", 20, [f"--policy.teacher_path={teacher}"])]
     assert [(r["method"], r["step"]) for r in rows] == [("onestep_flow_2stage", 10), ("onestep_flow_2stage", 20)]
     assert resolve_method("onestep_flow_2stage").teacher == "fm10"
-    # The distillation recipe's suffixes give the two-stage student its own run and keep the fm teacher.
-    suffixed = resolve_method("onestep_flow_2stage_w500_l1")
-    assert (suffixed.run, suffixed.teacher) == ("onestep_flow_2stage_w500_l1", "fm10")
-    assert resolve_method("onestep_flow_distill_w500_l1").teacher is None
+    assert resolve_method("onestep_flow").teacher is None
 
     # Listed beside its teacher, the fm run is evaluated at each step and trained only once.
     calls.clear()
@@ -685,89 +659,3 @@ def test_two_stage_method_trains_its_fm_teacher_first_and_points_the_student_at_
     assert [(name, stop) for name, stop, _ in calls] == [
         ("fm", 10), ("fm", 20), ("onestep_flow_2stage", 10), ("onestep_flow_2stage", 20)
     ]
-
-
-@pytest.mark.parametrize(
-    ("method", "recipe"),
-    [
-        ("onestep_flow_paper", "PAPER_OBJECTIVE"),
-        ("onestep_flow_flowmap", "FLOWMAP_OBJECTIVE"),
-        ("onestep_flow_distill", "DISTILL_OBJECTIVE"),
-        ("onestep_flow_meanflow", "MEANFLOW_OBJECTIVE"),
-        ("onestep_flow_2stage", "DISTILL_OBJECTIVE"),
-        # The default of 2026-12-17 to 2026-12-23 (the default's objective less its energy term).
-        ("onestep_flow_distill_w500_l1", "DISTILL_L1_OBJECTIVE"),
-        ("onestep_flow_2stage_w500_l1", "DISTILL_L1_OBJECTIVE"),
-        ("onestep_flow_freeze50", "DISTILL_L1_OBJECTIVE"),
-    ],
-)
-def test_named_recipe_methods_train_exactly_the_config_modules_recipe(method, recipe):
-    """A bench method's flags, parsed by draccus as lerobot-train parses them, set the recipe's fields to its values."""
-    import draccus
-
-    from lerobot_onestep import configuration_onestep_flow as configuration
-
-    fields = getattr(configuration, recipe)
-    flags = [f"--{flag.removeprefix('--policy.')}" for flag in resolve_method(method, "curve").train_flags
-             if flag.startswith("--policy.") and flag.removeprefix("--policy.").partition("=")[0] in fields]
-    assert len(flags) == len(fields)
-    parsed = draccus.parse(config_class=configuration.OneStepFlowConfig, args=flags)
-    assert {key: getattr(parsed, key) for key in fields} == fields
-    # Each recipe departs from the paper in the paper's own fields, or in MeanFlow's.
-    if recipe != "MEANFLOW_OBJECTIVE":
-        assert set(fields) <= set(configuration.PAPER_OBJECTIVE)
-
-
-def test_tilde_suffix_evaluates_the_same_run_with_a_scaled_acting_noise():
-    plain, zero = resolve_method("onestep_flow_distill_w500_l1"), resolve_method("onestep_flow_distill_w500_l1~0")
-    assert (zero.run, zero.train_flags, zero.num_inference_steps) == (plain.run, plain.train_flags, 1)
-    assert dict(zero.eval_config) == {"noise_scale": 0.0} and plain.eval_config == ()
-    ten = resolve_method("fm10~0.5")
-    assert (ten.run, ten.num_inference_steps, dict(ten.eval_config)) == ("fm", 10, {"noise_scale": 0.5})
-    assert resolve_method("onestep_flow~0.25@10").num_inference_steps == 10
-    for bad, message in [("act~0", "not an onestep_flow method"), ("diffusion_ddim10~0", "not an onestep_flow method"),
-                         ("onestep_flow~x", "noise scale >= 0"), ("onestep_flow~-1", "noise scale >= 0"),
-                         ("onestep_flow~nan", "noise scale >= 0")]:
-        with pytest.raises(ValueError, match=message):
-            resolve_method(bad)
-
-
-def test_colon_suffix_evaluates_the_same_run_with_the_students_or_the_emas_weights():
-    plain, student = resolve_method("onestep_flow", "bench"), resolve_method("onestep_flow:student", "bench")
-    assert (student.run, student.train_flags, student.num_inference_steps) == (plain.run, plain.train_flags, 1)
-    assert dict(student.eval_config) == {"use_ema_for_inference": False}
-    assert dict(resolve_method("onestep_flow:ema").eval_config) == {"use_ema_for_inference": True}
-    both = resolve_method("onestep_flow_distill_w500_l1:student~0@10")
-    assert (both.run, both.num_inference_steps) == ("onestep_flow_distill_w500_l1", 10)
-    assert dict(both.eval_config) == {"noise_scale": 0.0, "use_ema_for_inference": False}
-    assert resolve_method("fm10:student").run == "fm"
-    episode = resolve_method("onestep_flow:student:episode~0.5")
-    assert (episode.run, episode.train_flags) == (plain.run, resolve_method("onestep_flow").train_flags)
-    assert dict(episode.eval_config) == {"noise_scale": 0.5, "use_ema_for_inference": False, "episode_noise": True}
-    assert dict(resolve_method("onestep_flow:episode").eval_config) == {"episode_noise": True}
-    for bad, message in [("act:student", "not an onestep_flow method"), ("diffusion_win_ddim10:student", "not an onestep_flow method"),
-                         ("act_default:episode", "not an onestep_flow method"),
-                         ("onestep_flow:student:ema", "the same field twice"),
-                         ("onestep_flow:teacher", "names how the run acts"), ("onestep_flow:", "names how the run acts")]:
-        with pytest.raises(ValueError, match=message):
-            resolve_method(bad)
-
-
-def test_freeze_method_sets_the_teacher_freeze_step_as_a_share_of_the_run():
-    import draccus
-
-    from lerobot_onestep import OneStepFlowConfig
-    from lerobot_onestep.sim.methods import short_run_flags
-
-    method = resolve_method("onestep_flow_freeze50:student", "bench")
-    assert (method.run, method.freeze_fraction, method.teacher) == ("onestep_flow_freeze50", 0.5, None)
-    flags = (*method.train_flags, *short_run_flags(method, 10_000))
-    assert "--policy.teacher_freeze_step=5000" in flags
-    assert "--policy.teacher_freeze_step=1" in short_run_flags(resolve_method("onestep_flow_freeze10"), 3)
-    assert not any("teacher_freeze_step" in f for f in short_run_flags(resolve_method("onestep_flow"), 10_000))
-    policy_args = [f.removeprefix("--policy.") for f in flags if f.startswith("--policy.") and "type=" not in f]
-    config = draccus.parse(OneStepFlowConfig, args=[f"--{a}" for a in policy_args])
-    assert config.teacher_freeze_step == 5000 and config.use_rcaf
-    for bad in ("onestep_flow_freeze0", "onestep_flow_freeze100"):
-        with pytest.raises(ValueError, match="freeze point"):
-            resolve_method(bad)

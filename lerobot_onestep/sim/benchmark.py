@@ -411,7 +411,7 @@ def run_success_benchmark(
                     rows.append({
                         "method": method.name, "step": step, "seed": seed,
                         "train_flags": [relative_flag(flag, out) for flag in spec["flags"]],
-                        **result, "checkpoint": relative_to(result["checkpoint"], out),
+                        **result, "checkpoint": relative_to(checkpoint, out),
                     })
                     write_report(rows, out, meta, title=f"Success rates ({steps} steps, {demos} demos)")
                     print(markdown_table(rows[-1:]).splitlines()[-1], flush=True)
