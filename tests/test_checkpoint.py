@@ -57,6 +57,17 @@ def test_wrong_type_names_the_type_field(checkpoint):
     assert "not valid for ACTConfig" not in str(err.value)
 
 
+def test_a_checkpoint_of_an_earlier_version_names_its_removed_fields(checkpoint):
+    # What a checkpoint saved before `objective` chose the objective whole holds.
+    edit_config(checkpoint, rcaf_anchor="model", consistency_loss="l1", energy_weight=1.0)
+    with pytest.raises(CheckpointError) as err:
+        OneStepFlowPolicy.from_pretrained(checkpoint)
+    message = str(err.value)
+    assert message.startswith(f"{checkpoint / 'config.json'} has fields that this version of onestep_flow does not have: "
+                              "['consistency_loss', 'energy_weight', 'rcaf_anchor']")
+    assert "commit 12f442f" in message
+
+
 def test_truncated_weights_name_the_file(checkpoint):
     data = (checkpoint / "model.safetensors").read_bytes()
     (checkpoint / "model.safetensors").write_bytes(data[: len(data) // 2])

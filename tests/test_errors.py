@@ -26,17 +26,15 @@ DRACCUS_GENERIC = "Couldn't instantiate class"
 # One invalid value for every field OneStepFlowConfig checks, as a user types it.
 INVALID_FLAGS = [
     ("n_obs_steps", "0"), ("horizon", "-4"), ("n_action_steps", "17"), ("vision_backbone", "vit_b_16"),
-    ("pretrained_backbone_weights", "imagenet"), ("crop_shape", "[0,10]"), ("point_cloud_encoder", "pointnet"),
+    ("pretrained_backbone_weights", "imagenet"), ("crop_shape", "[0,10]"),
     ("point_cloud_num_points", "0"), ("point_cloud_hidden_dims", "[]"), ("point_cloud_center", "[0.0,.inf,0.0]"),
     ("point_cloud_scale", "0"), ("dim_model", "0"), ("n_layers", "0"), ("n_heads", "3"), ("mlp_ratio", "0"),
-    ("dropout", "1.0"), ("timestep_embed_dim", "127"), ("num_inference_steps", "0"),
-    ("on_nonfinite_action", "ignore"), ("ema_decay", "1.0"), ("consistency_target", "shortcut"),
+    ("dropout", "1.0"), ("timestep_embed_dim", "127"), ("num_inference_steps", "0"), ("noise_scale", "-1"),
+    ("on_nonfinite_action", "ignore"), ("ema_decay", "1.0"), ("objective", "shortcut"),
     ("flow_batch_ratio", "1.0"), ("dt_min", "0"), ("anchor_ratio", "0"), ("recursive_steps", "0"),
-    ("residual_clamp", "-1"), ("rcaf_anchor", "teacher"), ("rcaf_form", "closed_form"), ("rcaf_tail", "long"),
-    ("rcaf_anchor_warmup_steps", "-1"), ("rcaf_query_fraction", "1.5"), ("cfm_negatives", "random"),
-    ("freq_weight", "-1"), ("freq_warmup_steps", "-1"), ("focal_alpha", "-1"), ("mask_sigma", "0"),
-    ("cfm_margin", "-0.4"), ("cfm_weight", "-1"), ("optimizer_lr", "0"), ("scheduler_warmup_steps", "-1"),
-    ("scheduler_decay_steps", "0"),
+    ("residual_clamp", "-1"), ("freq_weight", "-1"), ("freq_warmup_steps", "-1"), ("focal_alpha", "-1"),
+    ("mask_sigma", "0"), ("cfm_margin", "-0.4"), ("cfm_weight", "-1"), ("optimizer_lr", "0"),
+    ("optimizer_weight_decay", "-1"), ("scheduler_warmup_steps", "-1"),
 ]
 
 

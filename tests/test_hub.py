@@ -30,7 +30,6 @@ from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
 from lerobot_onestep import OneStepFlowConfig, hub
-from lerobot_onestep.configuration_onestep_flow import MEANFLOW_OBJECTIVE, PAPER_OBJECTIVE
 from lerobot_onestep.modeling_onestep_flow import OneStepFlowPolicy
 
 from conftest import ACTION_DIM, STATE_DIM, TINY_MODEL, write_dataset
@@ -241,47 +240,26 @@ def _method_part(config: OneStepFlowConfig) -> str:
     return text[text.index("## Method") : text.index("## Training data")]
 
 
-def test_card_describes_the_consistency_target_and_loss_the_checkpoint_was_trained_with():
-    paper = _method_part(small_config(**PAPER_OBJECTIVE))
+def test_card_describes_the_objective_the_checkpoint_was_trained_with():
+    paper = _method_part(small_config(objective="paper"))
+    assert "the paper's objective" in paper and "`objective=paper`" in paper
     assert "long-span prediction" in paper and "2-step recursive tail" in paper and "squared error" in paper
-    distill = _method_part(small_config(
-        rcaf_anchor="model", rcaf_form="direct", rcaf_tail="instantaneous", recursive_steps=9, consistency_loss="l1"
-    ))
-    assert "distillation form" in distill and "10 Euler steps" in distill and "absolute error" in distill
-    assert "long-span prediction" not in distill
-    other = _method_part(small_config(rcaf_anchor="model", rcaf_form="direct", rcaf_tail="span"))
-    assert "`rcaf_anchor=model`, `rcaf_form=direct`, `rcaf_tail=span`" in other
-    assert "MeanFlow" in _method_part(small_config(**MEANFLOW_OBJECTIVE))
-    # MeanFlow on the paper's RCAF fields is still not the paper's recipe.
-    assert "as the paper writes it" not in _method_part(small_config(**{**PAPER_OBJECTIVE, **MEANFLOW_OBJECTIVE}))
-    # The default objective names itself and its warm-up; the paper's recipe says so too.
+    assert "energy score" not in paper and "default objective" not in paper
     default = _method_part(small_config())
-    assert "default form" in default and "distillation form" in default and "absolute error" in default
-    assert "over the first 500 optimizer steps" in default
-    # The energy term, where a checkpoint trained one: its reference, draws, weight and start.
-    # The default trains it against the demonstrated chunk; the paper's recipe and plain flow matching do not.
-    assert "8 noise draws" in default and "`energy_reference=data`" in default and "`energy_weight=1.0`" in default
-    assert "energy distance" not in paper
-    earlier = _method_part(small_config(energy_weight=0.0))  # the default of 2026-12-17 to 2026-12-23
-    assert "`DISTILL_L1_OBJECTIVE`" in earlier and "default form" in earlier and "`DEFAULT_OBJECTIVE`" not in earlier
-    assert "energy distance" not in earlier
-    assert "energy distance" not in _method_part(small_config(use_rcaf=False, use_dtfc=False, use_cfm=False))
-    card = hub.make_model_card(small_config(), "user/data").text
-    assert "| `energy_weight` | 1.0 |" in card and "| `energy_reference` | data |" in card
-    assert "| `energy_draws` | 8 |" in card
-    teacher = _method_part(small_config(energy_weight=0.5, energy_draws=2, energy_reference="teacher", energy_start_step=1500))
-    assert "2 noise draws" in teacher and "the teacher's targets" in teacher and "from optimizer step 1500" in teacher
-    assert "as the paper writes it" in paper and "warmed up" not in paper and "default form" not in paper
-    # The paper's objective is named by its loss fields whatever schedule trained it.
-    assert "as the paper writes it" in _method_part(small_config(**{**PAPER_OBJECTIVE, "scheduler_type": "wsd"}))
-    # The configuration table names the recipe's fields with their values.
-    assert "| `consistency_loss` | l1 |" in hub.make_model_card(small_config(consistency_loss="l1"), "user/data").text
-    # Where the consistency target's teacher came from: the EMA, a frozen checkpoint, or the EMA frozen mid-run.
+    assert "default objective" in default and "`objective=default`" in default
+    assert "distillation form" in default and "10 Euler steps" in default and "absolute error" in default
+    assert "500-step warm-up" in default and "8 noise draws" in default and "energy score" in default
+    assert "long-span prediction" not in default
+    assert "ManiFlow's consistency target" in _method_part(small_config(objective="maniflow"))
+    fm = _method_part(small_config(objective="flow_matching"))
+    assert "plain conditional flow matching" in fm and "dt=0" in fm
+    ablated = _method_part(small_config(objective="paper", use_dtfc=False))
+    assert "with DTFC disabled" in ablated
+    card = hub.make_model_card(small_config(objective="paper"), "user/data").text
+    assert "| `objective` | paper |" in card and "| `tail_steps` (N) | 2 |" in card
+    # Where the consistency target's teacher came from: the EMA or a frozen checkpoint.
     assert "frozen" not in default
     assert "two-stage distillation, `teacher_path`" in _method_part(small_config(teacher_path="outputs/train/fm"))
-    one_run = _method_part(small_config(teacher_freeze_step=5000))
-    assert "`teacher_freeze_step=5000`" in one_run and "student's weights" in one_run
-    assert "| `teacher_freeze_step` | 5000 |" in hub.make_model_card(small_config(teacher_freeze_step=5000), "user/data").text
 
 
 def test_card_is_built_offline_without_validation(monkeypatch):
@@ -406,12 +384,12 @@ def test_pickle_only_repo_error_names_the_missing_safetensors(pickle_only_repo):
 
 
 def test_a_checkpoint_saved_with_the_papers_objective_keeps_it_whatever_the_defaults(tmp_path):
-    # A checkpoint saved before the default objective changed records every field in its config.json, so
-    # loading (or resuming) it trains and acts with the objective it was saved with, not today's defaults.
-    saved = small_policy(**PAPER_OBJECTIVE)
+    # The objective is saved in config.json, so loading (or resuming) trains and acts with the objective it was
+    # saved with, not today's defaults.
+    saved = small_policy(objective="paper", recursive_steps=3)
     saved.save_pretrained(tmp_path)
     written = json.loads((tmp_path / "config.json").read_text())
-    assert {field: written[field] for field in PAPER_OBJECTIVE} == PAPER_OBJECTIVE
+    assert (written["objective"], written["recursive_steps"]) == ("paper", 3)
     loaded = OneStepFlowPolicy.from_pretrained(tmp_path).config
-    assert {field: getattr(loaded, field) for field in PAPER_OBJECTIVE} == PAPER_OBJECTIVE
-    assert OneStepFlowConfig().rcaf_anchor != loaded.rcaf_anchor  # the defaults differ from what it keeps
+    assert (loaded.objective, loaded.tail_steps, loaded.recipe.anchor) == ("paper", 3, "data")
+    assert OneStepFlowConfig().objective != loaded.objective

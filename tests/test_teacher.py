@@ -9,12 +9,11 @@ import torch
 from safetensors.torch import load_file
 
 from lerobot_onestep import OneStepFlowConfig
-from lerobot_onestep.configuration_onestep_flow import DISTILL_OBJECTIVE
 from lerobot_onestep.modeling_onestep_flow import OneStepFlowPolicy
 
 from conftest import TINY_MODEL, make_batch
 
-PLAIN_FM = {"use_rcaf": False, "use_dtfc": False, "use_cfm": False}
+PLAIN_FM = {"objective": "flow_matching"}
 
 
 def save_teacher(folder, features, seed=0, **overrides):
@@ -30,7 +29,7 @@ def save_teacher(folder, features, seed=0, **overrides):
 
 def student(features, teacher_dir, seed=1, **overrides):
     torch.manual_seed(seed)
-    config = OneStepFlowConfig(**features, **{**TINY_MODEL, **DISTILL_OBJECTIVE, "teacher_path": str(teacher_dir), **overrides})
+    config = OneStepFlowConfig(**features, **{**TINY_MODEL, "teacher_path": str(teacher_dir), **overrides})
     return OneStepFlowPolicy(config).train()
 
 
@@ -51,6 +50,7 @@ def test_student_starts_from_the_teachers_ema_and_the_target_comes_from_the_froz
     assert frozen is not policy.ema_model
     assert torch.equal(frozen.ditx.head.weight, teacher.ema_model.ditx.head.weight)
     assert not torch.equal(policy.model.ditx.head.weight, teacher.ema_model.ditx.head.weight)
+    policy.optimizer_step.fill_(1000)  # past the default objective's 500-step warm-up: the target is the teacher's
     with torch.no_grad():
         loss_0, _ = policy.forward(batch)  # the same training noise each time: the step did not change
         frozen.ditx.head.weight.mul_(2.0)
@@ -82,8 +82,8 @@ def test_a_resumed_student_is_not_reinitialised(state_features, tmp_path):
     ("teacher_overrides", "student_overrides", "message"),
     [
         ({"dim_model": 64, "n_heads": 4}, {}, "dim_model: teacher 64, student 32"),
-        ({}, {"rcaf_tail": "span"}, "rcaf_tail='span'"),
-        ({}, {"rcaf_form": "residual"}, "rcaf_form='residual'"),
+        ({}, {"objective": "paper"}, "objective='paper' queries them: the residual form's long-span prediction"),
+        ({}, {"objective": "maniflow"}, "objective='maniflow' queries them: the 'maniflow' target"),
         ({}, {"horizon": 8, "n_action_steps": 8}, "horizon: teacher 16, student 8"),
     ],
 )
@@ -119,7 +119,7 @@ def test_a_teacher_trained_on_other_statistics_is_refused(state_features, tmp_pa
     for processor in make_pre_post_processors(teacher.config, dataset_stats=stats):
         processor.save_pretrained(tmp_path / "fm")
     torch.manual_seed(1)
-    config = OneStepFlowConfig(**state_features, **{**TINY_MODEL, **DISTILL_OBJECTIVE, "teacher_path": str(tmp_path / "fm")})
+    config = OneStepFlowConfig(**state_features, **{**TINY_MODEL, "teacher_path": str(tmp_path / "fm")})
     same = OneStepFlowPolicy(config, dataset_stats=stats).train()
     same.forward(make_batch(with_image=False))
     other = {**stats, "action": {"min": -2 * torch.ones(2), "max": torch.ones(2)}}
@@ -149,74 +149,3 @@ def test_teacher_path_may_name_a_step_folder_or_the_teacher_runs_output_dir(stat
     with pytest.raises(FileNotFoundError, match="teacher_path=.*empty_run.*--output_dir with checkpoints/last"):
         (tmp_path / "empty_run").mkdir()
         student(state_features, tmp_path / "empty_run").forward(make_batch(with_image=False))
-
-
-def test_teacher_freeze_step_trains_flow_matching_then_distils_from_the_frozen_ema(state_features, tmp_path):
-    """One-run two-stage distillation: flow matching before step K, then the frozen EMA is the teacher and
-    the student, started from its weights, acts."""
-    from lerobot_onestep.teacher import teacher_state
-
-    torch.manual_seed(0)
-    config = OneStepFlowConfig(
-        **state_features, **{**TINY_MODEL, "teacher_freeze_step": 3, "consistency_warmup_steps": 4,
-                             "ema_decay": 0.5, "ema_warmup": False},
-    )
-    policy = OneStepFlowPolicy(config).train()
-    batch = make_batch(with_image=False)
-    optimizer = torch.optim.SGD(policy.model.parameters(), lr=0.05)
-
-    def step():
-        loss, info = policy.forward(batch)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        policy.update()
-        return info
-
-    window = policy._observation_window({"observation.state": batch["observation.state"][:1, -1]})
-    noise = torch.randn(1, config.horizon, config.action_feature.shape[0])
-
-    def one_step(model, dt):
-        with torch.no_grad():
-            return noise + model.velocity(noise, torch.zeros(1), torch.full((1,), dt), model.encode(window))
-
-    with torch.no_grad():  # an EMA whose velocity depends on dt (adaLN-Zero starts blind to t and dt)
-        for p in policy.ema_model.parameters():
-            p.add_(0.05 * torch.randn_like(p))
-    assert not torch.allclose(one_step(policy.ema_model, 0.0), one_step(policy.ema_model, 1.0))
-    for k in range(3):  # before K: flow matching over the whole batch, the EMA follows the student
-        assert policy.acts_with_ema() and policy._acting_model() is policy.ema_model and not policy.queries_spans()
-        # It samples as flow matching does, at dt = 0: no span has been trained yet.
-        with torch.no_grad():
-            assert torch.allclose(policy.sample_chunk(window, noise=noise, num_steps=1), one_step(policy.ema_model, 0.0))
-        ema_before = policy.ema_model.ditx.head.weight.clone()
-        info = step()
-        assert "loss_rcaf" not in info and "consistency_target_weight" not in info, k
-        assert not torch.equal(policy.ema_model.ditx.head.weight, ema_before), k
-    assert not torch.equal(policy.model.ditx.head.weight, policy.ema_model.ditx.head.weight)
-    frozen = {k: v.clone() for k, v in policy.ema_model.state_dict().items()}
-    # At K the student starts from the EMA, which no longer moves; the consistency part trains, warmed up from K.
-    assert not policy.acts_with_ema() and policy._acting_model() is policy.model and policy.queries_spans()
-    loss, info = policy.forward(batch)
-    for name, value in frozen.items():
-        assert torch.equal(policy.model.state_dict()[name], value), name
-    assert "loss_rcaf" in info and info["consistency_target_weight"] == 0.0
-    optimizer.zero_grad()
-    loss.backward()
-    optimizer.step()
-    policy.update()
-    info = step()
-    assert info["consistency_target_weight"] == pytest.approx(0.25)  # (5 - 3) / 4 at the step after
-    assert int(policy.optimizer_step) == 5
-    for name, value in frozen.items():
-        assert torch.equal(policy.ema_model.state_dict()[name], value), name
-    assert not torch.equal(policy.model.ditx.head.weight, frozen["ditx.head.weight"])
-    # Saved and reloaded past K it still acts with the student; as a teacher checkpoint it serves the student's weights.
-    policy.save_pretrained(tmp_path / "run")
-    loaded = OneStepFlowPolicy.from_pretrained(tmp_path / "run").eval()
-    assert not loaded.acts_with_ema() and loaded._acting_model() is loaded.model
-    weights = teacher_state(tmp_path / "run", loaded.config)
-    assert torch.equal(weights["ditx.head.weight"], policy.model.ditx.head.weight)
-    with torch.no_grad():
-        chunk = loaded.sample_chunk(window, noise=noise, num_steps=1)
-    assert torch.allclose(chunk, one_step(loaded.model, 1.0), atol=1e-6)  # past K: the student, at dt = 1
