@@ -33,9 +33,9 @@ def crop_images(
     b = images.shape[0]
     tops = torch.randint(0, height - h + 1, (b,), generator=generator, device=generator.device if generator else None)
     lefts = torch.randint(0, width - w + 1, (b,), generator=generator, device=generator.device if generator else None)
-    return torch.stack(
-        [images[i, ..., int(top) : int(top) + h, int(left) : int(left) + w] for i, (top, left) in enumerate(zip(tops, lefts))]
-    )
+    # One host read of the offsets (not two per sample: a GPU generator's tensors would sync each time).
+    offsets = torch.stack([tops, lefts], dim=1).tolist()
+    return torch.stack([images[i, ..., top : top + h, left : left + w] for i, (top, left) in enumerate(offsets)])
 
 
 def replace_batchnorm_with_groupnorm(module: nn.Module, channels_per_group: int = 16) -> nn.Module:

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from torch import nn
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_onestep import OneStepFlowConfig
-from lerobot_onestep.encoders import DP3Encoder, ObservationEncoder
+from lerobot_onestep.encoders import DP3Encoder, ObservationEncoder, crop_images
 
 from conftest import ACTION_DIM, IMAGE_SHAPE, STATE_DIM, TINY_MODEL, make_batch
 
@@ -35,17 +36,70 @@ def test_batchnorm_kept_when_asked(features):
     assert any(isinstance(m, nn.BatchNorm2d) for m in enc.modules())
 
 
-def test_crop_random_in_training_centre_in_eval(features):
+def positions(batch_size: int, steps: int, height: int, width: int) -> torch.Tensor:
+    """(B, T, 3, H, W) images whose pixel (y, x) holds 1000 y + x, so a crop's corner names its offset."""
+    grid = 1000 * torch.arange(height)[:, None] + torch.arange(width)[None, :]
+    return grid.float().expand(batch_size, steps, 3, height, width).clone()
+
+
+def offsets(crops: torch.Tensor) -> list[tuple[int, int]]:
+    """(top, left) of each sample's crop of `positions` images, checked to be shared by its steps and channels."""
+    corner = crops[..., 0, 0]  # (B, T, 3)
+    assert (corner == corner[:, :1, :1]).all(), "one offset per sample, shared by its steps and channels"
+    return [divmod(int(value), 1000) for value in corner[:, 0, 0]]
+
+
+def test_crop_images_draws_one_random_offset_per_sample_from_the_generator():
+    images = positions(16, 2, 32, 32)
+    crops = crop_images(images, (24, 20), random=True, generator=torch.Generator().manual_seed(0))
+    assert crops.shape == (16, 2, 3, 24, 20)
+    drawn = offsets(crops)
+    assert all(0 <= top <= 8 and 0 <= left <= 12 for top, left in drawn)
+    # Each crop is the window of its sample's image at that offset.
+    for i, (top, left) in enumerate(drawn):
+        assert torch.equal(crops[i], images[i, ..., top : top + 24, left : left + 20])
+    assert len(set(drawn)) > 1  # the samples of a batch are augmented differently
+    again = crop_images(images, (24, 20), random=True, generator=torch.Generator().manual_seed(0))
+    other = crop_images(images, (24, 20), random=True, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(again, crops) and not torch.equal(other, crops)  # the seed decides the crops
+
+
+@pytest.mark.parametrize(("size", "crop", "corner"), [(32, (24, 24), (4, 4)), (33, (24, 20), (4, 6))])
+def test_crop_images_centre_crop_is_the_middle_window(size, crop, corner):
+    images = positions(3, 2, size, size)
+    centre = crop_images(images, crop, random=False)
+    top, left = corner
+    assert torch.equal(centre, images[..., top : top + crop[0], left : left + crop[1]])
+    assert offsets(centre) == [corner] * 3
+
+
+def test_crop_images_refuses_a_crop_larger_than_the_image():
+    images = torch.rand(2, 2, 3, 32, 32)
+    for crop in ((33, 24), (24, 40)):
+        with pytest.raises(ValueError, match=r"crop_shape=\(\d+, \d+\) does not fit images of shape \(3, 32, 32\)"):
+            crop_images(images, crop, random=True, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(crop_images(images, (32, 32), random=True), images)  # a full-size crop is the image
+
+
+def test_encoder_centre_crops_its_images_unless_they_are_already_cropped(features):
     cfg = OneStepFlowConfig(**features, **TINY_MODEL, crop_shape=(24, 24))
     enc = ObservationEncoder(cfg)
-    images = torch.rand(2, *IMAGE_SHAPE)
+    batch = make_batch(batch_size=3)
     seen = []
-    hook = enc.image_encoders[0].trunk.register_forward_pre_hook(lambda m, a: seen.append(a[0].shape))
-    enc.eval()
-    a, b = enc.image_encoders[0](images), enc.image_encoders[0](images)
-    torch.testing.assert_close(a, b)
-    hook.remove()
-    assert seen[0][-2:] == (24, 24)
+    enc.image_encoders[0].trunk.register_forward_pre_hook(lambda m, a: seen.append(a[0].shape[-2:]))
+    centre = {**batch, "observation.images.top": batch["observation.images.top"][..., 4:28, 4:28]}
+    for mode in (True, False):  # in training mode too: only the policy's training step crops at random
+        enc.train(mode)
+        torch.testing.assert_close(enc(batch), enc(centre, cropped=True), rtol=0, atol=0)
+    assert set(seen) == {(24, 24)}
+    # `crop` gives the training step its random view, which `cropped=True` then encodes as it is.
+    view = enc.crop(batch, random=True, generator=torch.Generator().manual_seed(0))
+    assert view["observation.images.top"].shape == (3, 2, 3, 24, 24)
+    assert torch.equal(view["observation.state"], batch["observation.state"])
+    assert not torch.allclose(enc(view, cropped=True), enc(batch))
+    # Without crop_shape the images are encoded whole.
+    uncropped = ObservationEncoder(OneStepFlowConfig(**features, **TINY_MODEL))
+    assert uncropped.crop(batch, random=True) is batch
 
 
 def test_tokens_depend_on_step_and_feature(features):

@@ -11,7 +11,6 @@ import torch.nn.functional as F  # noqa: N812
 from torch import Tensor
 
 from lerobot_onestep.losses import (
-    MEANFLOW_VELOCITIES,
     RCAFTarget,
     cfm_loss,
     cfm_terms,
@@ -22,8 +21,6 @@ from lerobot_onestep.losses import (
     flow_matching_loss,
     maniflow_target,
     masked_mean,
-    meanflow_loss,
-    meanflow_target,
     rcaf_loss,
     rcaf_target,
     spectral_relative_error,
@@ -675,19 +672,6 @@ def test_rcaf_direct_and_unclamped_residual_forms_share_the_fixed_point() -> Non
         torch.testing.assert_close(out.v_target, c, rtol=0, atol=1e-12)
 
 
-def test_rcaf_scheduled_anchor_interpolates_data_and_model() -> None:
-    x0, x1, t_start, span = _variant_case()
-    args = {"anchor_ratio": 0.2, "recursive_steps": 2, "residual_clamp": 5.0, "form": "direct"}
-    data = rcaf_target(_curved_teacher, x0, x1, t_start, span, **args)
-    model = rcaf_target(_curved_teacher, x0, x1, t_start, span, anchor="model", **args)
-    at0 = rcaf_target(_curved_teacher, x0, x1, t_start, span, anchor="scheduled", anchor_weight=0.0, **args)
-    at1 = rcaf_target(_curved_teacher, x0, x1, t_start, span, anchor="scheduled", anchor_weight=1.0, **args)
-    half = rcaf_target(_curved_teacher, x0, x1, t_start, span, anchor="scheduled", anchor_weight=0.5, **args)
-    torch.testing.assert_close(at0.v_target, data.v_target, rtol=0, atol=0)
-    torch.testing.assert_close(at1.v_target, model.v_target, rtol=0, atol=1e-12)
-    torch.testing.assert_close(half.v_anchor, 0.5 * (data.v_anchor + model.v_anchor), rtol=0, atol=1e-12)
-
-
 def test_rcaf_instantaneous_tail_distills_the_teachers_euler_sampler() -> None:
     # With the model anchor, the direct form and an instantaneous tail, v_target * span is N + 1 Euler
     # steps (rho * span, then N of (1 - rho) * span / N) of the teacher's dt = 0 velocity field.
@@ -718,7 +702,7 @@ def test_rcaf_instantaneous_tail_distills_the_teachers_euler_sampler() -> None:
     [
         ({"anchor": "teacher"}, "anchor"),
         ({"form": "closed"}, "form"),
-        ({"anchor_weight": 1.5}, "anchor_weight"),
+        ({"anchor": "scheduled"}, "anchor"),
         ({"tail": "long"}, "tail"),
     ],
 )
@@ -731,154 +715,15 @@ def test_rcaf_target_rejects_unknown_variants(kwargs: dict, name: str) -> None:
         )
 
 
-# ========= CFM negatives that share the noise (beyond the paper) ============
-
-
-def test_cfm_shared_noise_negatives_are_other_actions_from_the_same_noise() -> None:
-    v_pred, x0, x1 = _randn(4, 3, 2, seed=30), _randn(4, 3, 2, seed=31), _randn(4, 3, 2, seed=32)
-    v_target = x1 - x0
-    l_pos, l_neg = cfm_terms(v_pred, v_target, negatives="shared_noise", noise=x0)
-    expected_neg = (v_pred - (x1.roll(1, dims=0) - x0)).square().mean(dim=(1, 2))
-    torch.testing.assert_close(l_pos, (v_pred - v_target).square().mean(dim=(1, 2)))
-    torch.testing.assert_close(l_neg, expected_neg)
-    # With a perfect prediction, L_neg is exactly the squared distance between the two actions.
-    _, l_neg_exact = cfm_terms(v_target, v_target, negatives="shared_noise", noise=x0)
-    torch.testing.assert_close(l_neg_exact, (x1 - x1.roll(1, dims=0)).square().mean(dim=(1, 2)))
-    loss = cfm_loss(v_pred, v_target, margin=10.0, weight=0.5, negatives="shared_noise", noise=x0)
-    torch.testing.assert_close(loss, (l_pos + 0.5 * F.relu(10.0 - l_neg)).mean())
-
-
-def test_cfm_shared_noise_needs_the_noise_and_a_known_name() -> None:
-    v = _randn(4, 3, 2)
-    with pytest.raises(ValueError, match="noise"):
-        cfm_terms(v, v, negatives="shared_noise")
-    with pytest.raises(ValueError, match="negatives"):
-        cfm_terms(v, v, negatives="random")
-
-
-# ========= MeanFlow target ============
-
-
-def _polynomial_field(x: Tensor, t: Tensor, dt: Tensor) -> Tensor:
-    """u(x, t, dt) = 0.5 t x - 2 dt^2 + 0.3 t: D u = 0.5 t v + 0.5 x + 0.3 + 4 dt along (v, 1, -1)."""
-    t_b, dt_b = t[:, None, None], dt[:, None, None]
-    return 0.5 * t_b * x - 2.0 * dt_b**2 + 0.3 * t_b
-
-
-@pytest.mark.parametrize("velocity", ["data", "model"])
-def test_meanflow_target_matches_the_identity_on_a_hand_checked_field(velocity: str) -> None:
-    x0, x1 = _randn(3, 4, 2, seed=40), _randn(3, 4, 2, seed=41)
-    t = torch.tensor([0.0, 0.25, 0.6], dtype=DTYPE)
-    dt = torch.tensor([1.0, 0.5, 0.0], dtype=DTYPE)
-    x_t, v_target = meanflow_target(_polynomial_field, x0, x1, t, dt, velocity=velocity)
-    for b, (tb, dtb) in enumerate(zip(t.tolist(), dt.tolist(), strict=True)):
-        xt = (1 - tb) * x0[b] + tb * x1[b]
-        v = x1[b] - x0[b] if velocity == "data" else 0.5 * tb * xt + 0.3 * tb  # u(x_t, t, 0)
-        du = 0.5 * tb * v + 0.5 * xt + 0.3 + 4.0 * dtb
-        torch.testing.assert_close(x_t[b], xt)
-        torch.testing.assert_close(v_target[b], v + dtb * du)
-    # At dt = 0 the target is the instantaneous velocity itself.
-    expected = x1[2] - x0[2] if velocity == "data" else _polynomial_field(x_t[2:], t[2:], dt[2:])[0]
-    torch.testing.assert_close(v_target[2], expected)
-
-
-def test_meanflow_target_default_is_the_model_velocity() -> None:
-    x0, x1 = _randn(2, 4, 2, seed=42), _randn(2, 4, 2, seed=43)
-    t, dt = torch.tensor([0.1, 0.3], dtype=DTYPE), torch.tensor([0.9, 0.4], dtype=DTYPE)
-    default = meanflow_target(_curved_teacher, x0, x1, t, dt)
-    explicit = meanflow_target(_curved_teacher, x0, x1, t, dt, velocity="model")
-    for a, b in zip(default, explicit, strict=True):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
-
-
-def test_meanflow_target_carries_no_gradient() -> None:
-    layer = torch.nn.Linear(2, 2, dtype=DTYPE)
-
-    def network(x: Tensor, t: Tensor, dt: Tensor) -> Tensor:
-        return layer(x) * (1 + t[:, None, None]) - dt[:, None, None]
-
-    x0 = _randn(2, 3, 2).requires_grad_(True)
-    x1 = _randn(2, 3, 2, seed=1)
-    for velocity in MEANFLOW_VELOCITIES:
-        out = meanflow_target(network, x0, x1, torch.tensor([0.0, 0.5], dtype=DTYPE),
-                              torch.tensor([1.0, 0.2], dtype=DTYPE), velocity=velocity)
-        assert not any(tensor.requires_grad for tensor in out)
-
-
-def test_meanflow_target_differentiates_through_ditx_attention() -> None:
-    """The jvp through DiTX (its scaled-dot-product attention has no forward-mode derivative on the fused
-    CPU kernel) agrees with reverse mode: w . (J v) == (J^T w) . v for a random w."""
-    from lerobot_onestep.ditx import DiTX
-
-    torch.manual_seed(0)
-    net = DiTX(action_dim=2, horizon=8, dim_model=32, n_layers=2, n_heads=4, timestep_embed_dim=16)
-    with torch.no_grad():
-        for p in net.parameters():
-            p.normal_(0.0, 0.05)
-    cond = torch.randn(3, 2, 32)
-
-    def network(x: Tensor, t: Tensor, dt: Tensor) -> Tensor:
-        return net(x, t, dt, cond)
-
-    x0, x1 = torch.randn(3, 8, 2), torch.randn(3, 8, 2)
-    t, dt = torch.tensor([0.0, 0.2, 0.5]), torch.tensor([1.0, 0.5, 0.25])
-    x_t, v_target = meanflow_target(network, x0, x1, t, dt, velocity="data")
-    v = x1 - x0
-    du = (v_target - v) / dt[:, None, None]
-
-    w = torch.randn(3, 8, 2)
-    x_r, t_r, dt_r = x_t.clone().requires_grad_(True), t.clone().requires_grad_(True), dt.clone().requires_grad_(True)
-    g_x, g_t, g_dt = torch.autograd.grad((network(x_r, t_r, dt_r) * w).sum(), (x_r, t_r, dt_r))
-    reverse = (g_x * v).sum() + g_t.sum() - g_dt.sum()
-    torch.testing.assert_close((w * du).sum(), reverse, rtol=1e-4, atol=1e-4)
-    assert du.abs().max() > 0
-
-
-@pytest.mark.parametrize(
-    ("t_start", "span", "name"),
-    [([0.0, -0.1], [0.5, 0.5], "t_start"), ([0.0, 0.1], [0.5, -0.1], "span"), ([0.5, 0.6], [0.5, 0.5], "t_start \\+ span")],
-)
-def test_meanflow_target_rejects_bad_times(t_start: list[float], span: list[float], name: str) -> None:
-    x = _randn(2, 3, 2)
-    with pytest.raises(ValueError, match=name):
-        meanflow_target(lambda x, t, dt: x, x, x, torch.tensor(t_start, dtype=DTYPE), torch.tensor(span, dtype=DTYPE))
-
-
-def test_meanflow_target_rejects_bad_shapes_and_unknown_velocity() -> None:
-    x, t = _randn(2, 3, 2), torch.tensor([0.1, 0.2], dtype=DTYPE)
-    with pytest.raises(ValueError, match="velocity"):
-        meanflow_target(lambda x, t, dt: x, x, x, t, t, velocity="teacher")
-    with pytest.raises(ValueError, match="same shape"):
-        meanflow_target(lambda x, t, dt: x, x, _randn(2, 4, 2), t, t)
-    with pytest.raises(ValueError, match="span must have shape"):
-        meanflow_target(lambda x, t, dt: x, x, x, t, t[:1])
-
-
-def test_meanflow_loss_weights_each_sample_by_its_detached_error() -> None:
-    v_pred = _randn(3, 4, 2, seed=44).requires_grad_(True)
-    v_target = _randn(3, 4, 2, seed=45) * torch.tensor([1.0, 10.0, 100.0], dtype=DTYPE)[:, None, None]
-    error = (v_pred - v_target).square().mean(dim=(1, 2))
-    loss = meanflow_loss(v_pred, v_target, power=1.0, eps=1e-3)
-    torch.testing.assert_close(loss, (error / (error.detach() + 1e-3)).mean())
-    # power = 0 is plain squared error, whose gradient grows with the target; with power = 1 it does not.
-    torch.testing.assert_close(meanflow_loss(v_pred, v_target, power=0.0), rcaf_loss(v_pred, v_target))
-    (grad,) = torch.autograd.grad(loss, v_pred)
-    (grad_mse,) = torch.autograd.grad(rcaf_loss(v_pred, v_target), v_pred)
-    per_sample, per_sample_mse = grad.flatten(1).norm(dim=1), grad_mse.flatten(1).norm(dim=1)
-    assert per_sample_mse[2] > 50 * per_sample_mse[0] and per_sample[2] < per_sample[0]
-    with pytest.raises(ValueError, match="power"):
-        meanflow_loss(v_pred, v_target, power=-1.0)
-
-
 # ========= energy distance =========
 
 
-def _energy_by_loops(samples, reference, valid, power=1.0):
+def _energy_by_loops(samples, reference, valid):
     """The energy distance of one group, by explicit loops over its pairs (RMS distance on real steps)."""
     real = valid.bool()
 
     def dist(a, b):
-        return (a[real] - b[real]).square().mean().sqrt() ** power
+        return (a[real] - b[real]).square().mean().sqrt()
 
     m, n = len(samples), len(reference)
     cross = sum(dist(x, y) for x in samples for y in reference) / (m * n)
@@ -898,9 +743,6 @@ def test_energy_distance_matches_its_formula_per_group_on_the_real_steps() -> No
     reference[1, :, 3:] = -1e6
     expected = torch.stack([_energy_by_loops(samples[i], reference[i], valid[i]) for i in range(3)]).mean()
     torch.testing.assert_close(energy_distance(samples, reference, valid), expected)
-    for power in (0.5, 1.5):  # the generalized form: each distance to the power b
-        expected = torch.stack([_energy_by_loops(samples[i], reference[i], valid[i], power) for i in range(3)]).mean()
-        torch.testing.assert_close(energy_distance(samples, reference, valid, power=power), expected)
     # A hand case: one step, one dimension, samples {0, 2} against {1, 3}: 2 * 1.5 - 2 - 2.
     hand = energy_distance(torch.tensor([0.0, 2.0]).view(1, 2, 1, 1), torch.tensor([1.0, 3.0]).view(1, 2, 1, 1))
     torch.testing.assert_close(hand, torch.tensor(-1.0), atol=1e-5, rtol=0)
@@ -939,23 +781,21 @@ def test_energy_distance_gradient_moves_a_collapsed_set_onto_the_missing_mode() 
     assert int((route > 0.5).sum()) == 6
 
 
-def test_energy_distance_force_fades_with_the_spread_only_above_power_one() -> None:
+def test_energy_distance_force_keeps_its_size_however_close_the_sets_are() -> None:
     # Two sets that agree in distribution but not sample by sample, shrunk together by c: the value is
-    # homogeneous of degree b, so each sample's gradient scales by c^(b - 1).
+    # homogeneous of degree 1, so each sample's gradient does not fade as the sets draw together.
     g = torch.Generator().manual_seed(3)
     samples, reference = torch.randn(4, 2, 6, 2, generator=g), torch.randn(4, 2, 6, 2, generator=g)
 
-    def force(scale: float, power: float) -> float:
+    def value_and_force(scale: float) -> tuple[float, float]:
         x = (scale * samples).requires_grad_(True)
-        energy_distance(x, scale * reference, power=power).backward()
-        return x.grad.norm().item()
+        value = energy_distance(x, scale * reference)
+        value.backward()
+        return value.item(), x.grad.norm().item()
 
-    for power, expected in ((1.0, 1.0), (1.5, 0.01**0.5), (1.9, 0.01**0.9)):
-        assert force(0.01, power) / force(1.0, power) == pytest.approx(expected, rel=1e-3)
-    # At b = 2 the distance compares only the means, so it is refused, as is b <= 0 or a NaN.
-    for power in (2.0, 0.0, -1.0, float("nan")):
-        with pytest.raises(ValueError, match=r"power must be in \(0, 2\)"):
-            energy_distance(samples, reference, power=power)
+    (value_far, force_far), (value_near, force_near) = value_and_force(1.0), value_and_force(0.01)
+    assert value_near == pytest.approx(0.01 * value_far, rel=1e-3)
+    assert force_near == pytest.approx(force_far, rel=1e-3)
 
 
 def test_energy_distance_gradient_is_finite_and_bad_shapes_are_refused() -> None:

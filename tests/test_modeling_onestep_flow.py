@@ -9,12 +9,12 @@ from safetensors.torch import load_file
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_onestep import OneStepFlowConfig
-from lerobot_onestep.configuration_onestep_flow import DISTILL_OBJECTIVE, MEANFLOW_OBJECTIVE, PAPER_OBJECTIVE
 from lerobot_onestep import losses
 from lerobot_onestep.modeling_onestep_flow import OneStepFlowPolicy
 
 from conftest import ACTION_DIM, IMAGE_SHAPE, STATE_DIM, TINY_MODEL, make_batch
 
+# Plain flow matching, chosen whole or by the paper's three ablation switches.
 PLAIN_FM = {"use_rcaf": False, "use_dtfc": False, "use_cfm": False}
 
 
@@ -41,21 +41,21 @@ def count_calls(module: torch.nn.Module) -> list[int]:
 
 
 def record_ditx_calls(ditx: torch.nn.Module) -> tuple[list[int], dict]:
-    """The batch size of each call of `ditx`, and the inputs x, t, dt and output v of its last call."""
+    """The batch size of each call of `ditx`, and the inputs x, t, dt, cond and output v of its last call."""
     sizes, io = [], {}
     ditx.register_forward_pre_hook(lambda m, a: sizes.append(a[0].shape[0]))
-    ditx.register_forward_hook(lambda m, a, out: io.update(x=a[0], t=a[1], dt=a[2], v=out))
+    ditx.register_forward_hook(lambda m, a, out: io.update(x=a[0], t=a[1], dt=a[2], cond=a[3], v=out))
     return sizes, io
 
 
 def spy_on_energy_distance(monkeypatch) -> list[tuple]:
-    """Each call of `losses.energy_distance`: (samples, reference, valid, value, power)."""
+    """Each call of `losses.energy_distance`: (samples, reference, valid, value)."""
     calls = []
     real = losses.energy_distance
 
-    def spy(samples, reference, valid=None, *, power=1.0):
-        value = real(samples, reference, valid, power=power)
-        calls.append((samples, reference, valid, value, power))
+    def spy(samples, reference, valid=None):
+        value = real(samples, reference, valid)
+        calls.append((samples, reference, valid, value))
         return value
 
     monkeypatch.setattr(losses, "energy_distance", spy)
@@ -101,27 +101,48 @@ def test_one_step_is_x0_plus_velocity_at_t0_dt1(features):
     torch.testing.assert_close(policy.predict_action_chunk(frame, noise=noise), expected)
 
 
-def test_plain_flow_matching_samples_with_instantaneous_velocity(features):
-    policy = make_policy(features, **PLAIN_FM).eval()
+@pytest.mark.parametrize("fields", [{"objective": "flow_matching"}, PLAIN_FM], ids=["objective", "switches"])
+@pytest.mark.parametrize("nfe", [1, 4])
+def test_plain_flow_matching_samples_with_instantaneous_velocity(features, fields, nfe):
+    policy = make_policy(features, num_inference_steps=nfe, **fields).eval()
+    randomise_heads(policy)
     seen = []
-    policy.ema_model.ditx.register_forward_hook(lambda m, args, out: seen.append(args[2].clone()))
-    policy.predict_action_chunk(single_frame(1))
-    assert torch.equal(seen[0], torch.zeros(1))  # never trained with dt > 0
+    policy.ema_model.ditx.register_forward_hook(lambda m, args, out: seen.append((args[1].clone(), args[2].clone())))
+    noise = torch.randn(2, policy.config.horizon, ACTION_DIM)
+    chunk = policy.sample_chunk(policy._observation_window(single_frame(2)), noise=noise)
+    # N Euler steps at t = i / N, each queried at dt = 0: the network never trained a span dt > 0.
+    assert [t.tolist() for t, _ in seen] == [[i / nfe] * 2 for i in range(nfe)]
+    assert all(torch.equal(dt, torch.zeros(2)) for _, dt in seen)
+    model, x = policy.ema_model, noise
+    with torch.no_grad():
+        cond = model.encode(policy._observation_window(single_frame(2)))
+        for i in range(nfe):
+            x = x + model.velocity(x, torch.full((2,), i / nfe), torch.zeros(2), cond) / nfe
+    torch.testing.assert_close(chunk, x)
 
 
-def test_energy_term_leaves_acting_unchanged(features):
-    """The energy score is a training term only: with the same weights and noise, a policy trained with it and one
-    without act identically, with one network call per chunk (so the per-chunk latency is unchanged)."""
-    with_term = make_policy(features).eval()
-    without = make_policy(features, energy_weight=0.0).eval()
-    randomise_heads(with_term)
-    without.load_state_dict(with_term.state_dict())
-    calls = count_calls(with_term.ema_model.ditx)
+def test_a_consistency_objective_samples_n_steps_at_span_one_over_n(features):
+    policy = make_policy(features, num_inference_steps=4).eval()
+    seen = []
+    policy.ema_model.ditx.register_forward_hook(lambda m, args, out: seen.append((args[1].clone(), args[2].clone())))
+    policy.predict_action_chunk(single_frame(2))
+    assert [t.tolist() for t, _ in seen] == [[i / 4] * 2 for i in range(4)]
+    assert all(torch.equal(dt, torch.full((2,), 0.25)) for _, dt in seen)
+
+
+@pytest.mark.parametrize("objective", ["paper", "maniflow"])
+def test_the_consistency_objectives_act_alike(features, objective):
+    """The objective is a training choice only: with the same weights and noise the default (with its energy score)
+    and the other consistency objectives act identically, with one network call per chunk (the same latency)."""
+    default = make_policy(features).eval()
+    other = make_policy(features, objective=objective).eval()
+    randomise_heads(default)
+    other.load_state_dict(default.state_dict())
+    calls = count_calls(default.ema_model.ditx)
     frame = single_frame(2)
-    noise = torch.randn(2, with_term.config.horizon, ACTION_DIM, generator=torch.Generator().manual_seed(3))
-    assert with_term.config.uses_energy and not without.config.uses_energy
+    noise = torch.randn(2, default.config.horizon, ACTION_DIM, generator=torch.Generator().manual_seed(3))
     torch.testing.assert_close(
-        with_term.predict_action_chunk(frame, noise=noise), without.predict_action_chunk(frame, noise=noise)
+        default.predict_action_chunk(frame, noise=noise), other.predict_action_chunk(frame, noise=noise), rtol=0, atol=0
     )
     assert calls[0] == 1
 
@@ -135,6 +156,14 @@ def test_select_action_queue_calls_network_once_per_chunk(features):
     policy.reset()
     policy.select_action(single_frame(2))
     assert calls[0] == 3
+
+
+def test_each_chunk_starts_from_fresh_noise(features):
+    policy = make_policy(features).eval()
+    randomise_heads(policy)
+    frame, steps = single_frame(2), policy.config.n_action_steps
+    actions = torch.stack([policy.select_action(frame) for _ in range(2 * steps)], dim=1)
+    assert not torch.allclose(actions[:, :steps], actions[:, steps:])  # the same frame, another draw, another chunk
 
 
 def test_select_action_uses_observation_history(features):
@@ -265,41 +294,46 @@ def test_ema_update_follows_warmed_up_decay(features):
     assert policy.current_ema_decay() == pytest.approx(0.9999)
 
 
-def test_ema_without_warmup_uses_constant_decay(features):
-    policy = make_policy(features, ema_decay=0.5, ema_warmup=False)
-    assert policy.current_ema_decay() == 0.5
-
-
 # ========= training =========
 
+# What every training step logs, and what the flow part's DTFC and CFM add.
+ALWAYS_LOGGED = {"loss_flow", "spec_rel_err_low", "spec_rel_err_high", "loss_total"}
+FLOW_PART_LOGGED = {"loss_dtfc", "dtfc_alpha_curr", "cfm_l_neg_mean", "cfm_hinge_active_frac"}
+# What each objective's consistency part logs: the default's direct form has no residual xi and logs how far the
+# teacher's velocity is from the sample's, its warm-up weight and its energy score; the paper's residual form logs
+# its correction xi.
+CONSISTENCY_LOGGED = {
+    "default": {"loss_rcaf", "rcaf_target_rms", "rcaf_anchor_gap_rms", "consistency_target_weight", "loss_energy"},
+    "paper": {"loss_rcaf", "rcaf_target_rms", "rcaf_xi_max", "rcaf_xi_clamped_frac"},
+    "maniflow": {"loss_maniflow"},
+}
 
 
-@pytest.mark.parametrize("objective", ["distill", "paper"])
-def test_forward_returns_loss_and_diagnostics_and_leaves_batch_unchanged(features, objective):
-    policy = make_policy(features, **(PAPER_OBJECTIVE if objective == "paper" else DISTILL_OBJECTIVE)).train()
+@pytest.mark.parametrize("objective", ["default", "paper", "maniflow"])
+def test_forward_returns_loss_and_the_objectives_diagnostics_and_leaves_batch_unchanged(features, objective):
+    policy = make_policy(features, objective=objective).train()
     batch = make_batch()
     snapshot = {k: v.clone() for k, v in batch.items()}
     loss, info = policy.forward(batch)
     assert loss.ndim == 0 and torch.isfinite(loss)
     assert set(batch) == set(snapshot) and all(torch.equal(batch[k], snapshot[k]) for k in batch)
-    expected = {
-        "loss_flow", "loss_dtfc", "dtfc_alpha_curr", "loss_rcaf", "cfm_l_neg_mean", "cfm_hinge_active_frac",
-        "spec_rel_err_low", "spec_rel_err_high", "loss_total", "rcaf_target_rms",
-    }
-    # The paper's residual form logs its correction xi; the distillation recipe's direct form has none, and
-    # logs how far the teacher's velocity is from the sample's instead.
-    recipe = {"rcaf_xi_max", "rcaf_xi_clamped_frac"} if objective == "paper" else {"rcaf_anchor_gap_rms"}
-    assert expected | recipe <= set(info) and all(isinstance(v, float) for v in info.values())
+    assert set(info) == ALWAYS_LOGGED | FLOW_PART_LOGGED | CONSISTENCY_LOGGED[objective]
+    assert all(isinstance(v, float) for v in info.values())
     loss.backward()
     assert all(p.grad is None for p in policy.ema_model.parameters())
 
 
-def test_all_switches_off_is_plain_flow_matching(features):
-    policy = make_policy(features, **PLAIN_FM).train()
+@pytest.mark.parametrize("fields", [{"objective": "flow_matching"}, PLAIN_FM], ids=["objective", "switches"])
+def test_flow_matching_is_eq_3_over_the_whole_batch(features, fields):
+    # objective="flow_matching" leaves the ablation switches at their defaults (on): they do not apply to it.
+    policy = make_policy(features, **fields).train()
     randomise_heads(policy)
+    sizes, _ = record_ditx_calls(policy.model.ditx)
+    teacher = count_calls(policy.ema_model.ditx)
     batch = make_batch()
     loss, info = policy.forward(batch)
-    assert set(info) == {"loss_flow", "spec_rel_err_low", "spec_rel_err_high", "loss_total"}
+    assert set(info) == ALWAYS_LOGGED  # no consistency part, no DTFC, no CFM
+    assert sizes == [8] and teacher[0] == 0  # the whole batch in the flow part, no teacher
 
     # The same computation by hand: Eq. 3 with x_t on the OT path, dt = 0, whole batch.
     x1 = batch["action"]
@@ -312,8 +346,9 @@ def test_all_switches_off_is_plain_flow_matching(features):
     torch.testing.assert_close(loss, F.mse_loss(v, x1 - x0))
 
 
-def test_objective_sums_the_three_losses(features, monkeypatch):
-    policy = make_policy(features, freq_warmup_steps=0).train()
+@pytest.mark.parametrize("objective", ["default", "paper", "maniflow"])
+def test_objective_sums_its_losses(features, monkeypatch, objective):
+    policy = make_policy(features, objective=objective, freq_warmup_steps=0).train()
     parts = {}
     for name in ("cfm_loss", "dtfc_loss", "rcaf_loss", "energy_distance"):
         original = getattr(losses, name)
@@ -325,35 +360,51 @@ def test_objective_sums_the_three_losses(features, monkeypatch):
         monkeypatch.setattr(losses, name, wrapped)
     loss, _ = policy.forward(make_batch())
     cfg = policy.config
+    # Eq. 12: L_consistency + L_CFM + lambda_freq * alpha_curr * L_DTFC (alpha_curr = 1 without the curriculum) ...
     expected = parts["rcaf_loss"] + parts["cfm_loss"] + cfg.freq_weight * 1.0 * parts["dtfc_loss"]
-    # The default adds the energy score of the one-step map (DEFAULT_OBJECTIVE) with its weight.
-    expected = expected + cfg.energy_weight * parts["energy_distance"]
+    # ... plus, for the default only, its energy score with weight 1.
+    assert ("energy_distance" in parts) == (objective == "default")
+    if objective == "default":
+        expected = expected + 1.0 * parts["energy_distance"]
     torch.testing.assert_close(loss, expected)
 
 
-def test_student_calls_are_batched_into_one_ditx_call(features):
-    policy = make_policy(features).train()
+@pytest.mark.parametrize(
+    ("fields", "teacher_calls"),
+    [
+        ({}, 1 + 9),  # the default: the anchor's dt = 0 call + its 9-step tail (the direct form has no v_long)
+        ({"recursive_steps": 3}, 1 + 3),
+        ({"objective": "paper"}, 1 + 2),  # v_long + the paper's N = 2 tail
+        ({"objective": "paper", "recursive_steps": 4}, 1 + 4),
+        ({"objective": "maniflow"}, 1),  # one jump from x_next
+    ],
+)
+def test_student_calls_are_batched_into_one_ditx_call(features, fields, teacher_calls):
+    policy = make_policy(features, **fields).train()
     student = count_calls(policy.model.ditx)
     teacher = count_calls(policy.ema_model.ditx)
-    encoder = count_calls(policy.model.encoder)
+    encoder, teacher_encoder = count_calls(policy.model.encoder), count_calls(policy.ema_model.encoder)
     policy.forward(make_batch(batch_size=8))
-    assert student[0] == 1 and encoder[0] == 1
-    assert teacher[0] == 1 + policy.config.recursive_steps  # v_long + the N-step tail
+    assert student[0] == 1 and encoder[0] == 1 and teacher_encoder[0] == 1
+    assert teacher[0] == teacher_calls
 
 
-def test_batch_split_sizes(features):
-    policy = make_policy(features).train()
-    sizes = []
-    policy.model.ditx.register_forward_pre_hook(lambda m, a: sizes.append(a[0].shape[0]))
+@pytest.mark.parametrize(
+    ("objective", "rows"),
+    [
+        # 6 flow samples at t_a and t_b (DTFC) + 2 consistency samples + the energy score's 8 one-step draws for
+        # each of the 2, one call; without the energy score, the part's 2 only; flow matching: the whole batch.
+        ("default", 6 + 6 + 2 + 2 * 8),
+        ("paper", 6 + 6 + 2),
+        ("maniflow", 6 + 6 + 2),
+        ("flow_matching", 8),
+    ],
+)
+def test_batch_split_sizes(features, objective, rows):
+    policy = make_policy(features, objective=objective).train()
+    sizes, _ = record_ditx_calls(policy.model.ditx)
     policy.forward(make_batch(batch_size=8))
-    # 6 flow samples at t_a and t_b (DTFC) + 2 consistency samples + the energy term's 8 one-step draws for each
-    # of the 2, one call; without the term, the part's 2 only.
-    assert sizes == [6 + 6 + 2 + 2 * 8]
-    policy = make_policy(features, energy_weight=0.0).train()
-    sizes.clear()
-    policy.model.ditx.register_forward_pre_hook(lambda m, a: sizes.append(a[0].shape[0]))
-    policy.forward(make_batch(batch_size=8))
-    assert sizes == [6 + 6 + 2]
+    assert sizes == [rows]
 
 
 def test_padded_steps_do_not_contribute(features):
@@ -378,51 +429,13 @@ def test_padded_steps_do_not_contribute(features):
     assert loss_c > 10 * loss_a
 
 
-def test_maniflow_target_option(features):
-    policy = make_policy(features, consistency_target="maniflow").train()
-    loss, info = policy.forward(make_batch())
-    assert torch.isfinite(loss) and "loss_maniflow" in info and "rcaf_xi_max" not in info
-
-
-@pytest.mark.parametrize("velocity", ["data", "model"])
-def test_meanflow_target_trains_the_student_through_a_detached_target(features, monkeypatch, velocity):
-    policy = make_policy(features, **{**MEANFLOW_OBJECTIVE, "meanflow_velocity": velocity, "rcaf_query_fraction": 1.0})
-    randomise_heads(policy)
-    calls, targets = [], []
-    original_target, original_loss = losses.meanflow_target, losses.meanflow_loss
-
-    def spy_target(network, x0, x1, t_start, span, **kwargs):
-        calls.append({"t_start": t_start.clone(), "span": span.clone(), **kwargs})
-        return original_target(network, x0, x1, t_start, span, **kwargs)
-
-    def spy_loss(v_pred, v_target, valid=None, **kwargs):
-        targets.append((v_target, kwargs))
-        return original_loss(v_pred, v_target, valid, **kwargs)
-
-    monkeypatch.setattr(losses, "meanflow_target", spy_target)
-    monkeypatch.setattr(losses, "meanflow_loss", spy_loss)
-    loss, info = policy.train().forward(make_batch(batch_size=16))
-    assert torch.isfinite(loss) and {"loss_meanflow", "meanflow_target_rms"} <= set(info)
-    assert "rcaf_xi_max" not in info and "rcaf_target_rms" not in info
-    (call,) = calls
-    assert call["velocity"] == velocity
-    # rcaf_query_fraction has the same meaning: the whole part at the 1-NFE query (t, dt) = (0, 1).
-    assert torch.equal(call["t_start"], torch.zeros_like(call["t_start"]))
-    assert torch.equal(call["span"], torch.ones_like(call["span"]))
-    ((v_target, loss_kwargs),) = targets
-    assert not v_target.requires_grad and info["meanflow_target_rms"] > 0
-    assert loss_kwargs == {"power": policy.config.meanflow_loss_power}
-    loss.backward()
-    assert all(p.grad is None for p in policy.ema_model.parameters())
-    assert policy.model.ditx.head.weight.grad.abs().sum() > 0
-
-
-def test_training_noise_is_a_function_of_seed_and_step(features):
-    policy = make_policy(features).train()
+@pytest.mark.parametrize("crop_shape", [None, (24, 24)])
+def test_training_noise_is_a_function_of_seed_and_step(features, crop_shape):
+    policy = make_policy(features, crop_shape=crop_shape).train()
     batch = make_batch()
     torch.manual_seed(1)
     a, _ = policy.forward(batch)
-    torch.manual_seed(2)  # the global RNG (data loader, crops) does not change the training noise
+    torch.manual_seed(2)  # the global RNG (data loader, ...) changes neither the noise nor the random crops
     b, _ = policy.forward(batch)
     assert torch.equal(a, b)
     policy.update()
@@ -650,66 +663,127 @@ def test_point_cloud_policy_save_load_roundtrip(cloud_features, tmp_path):
     )
 
 
-def _captured_rcaf_calls(policy, monkeypatch, batch_size: int = 16) -> dict:
+# ========= what each objective trains =========
+
+
+def _captured_rcaf_calls(policy, monkeypatch, batch_size: int = 16, batch: dict | None = None) -> dict:
+    """The keywords, times and output of the step's `losses.rcaf_target` call, and the step's `info`."""
     captured = {}
     original = losses.rcaf_target
 
     def spy(teacher, x0, x1, t_start, span, **kwargs):
-        captured.update(t_start=t_start.clone(), span=span.clone(), **kwargs)
-        return original(teacher, x0, x1, t_start, span, **kwargs)
+        out = original(teacher, x0, x1, t_start, span, **kwargs)
+        captured.update(t_start=t_start.clone(), span=span.clone(), out=out, **kwargs)
+        return out
 
-    monkeypatch.setattr(losses, "rcaf_target", spy)
-    _, info = policy.forward(make_batch(batch_size=batch_size))
-    captured["info"] = info
+    with monkeypatch.context() as patch:
+        patch.setattr(losses, "rcaf_target", spy)
+        _, captured["info"] = policy.forward(make_batch(batch_size=batch_size) if batch is None else batch)
     return captured
 
 
-def test_query_fraction_puts_the_consistency_part_at_the_inference_query(features, monkeypatch):
-    at_query = _captured_rcaf_calls(make_policy(features, rcaf_query_fraction=1.0), monkeypatch)
-    assert torch.equal(at_query["t_start"], torch.zeros_like(at_query["t_start"]))
-    assert torch.equal(at_query["span"], torch.ones_like(at_query["span"]))
-    paper = _captured_rcaf_calls(make_policy(features, **PAPER_OBJECTIVE), monkeypatch)
+@pytest.mark.parametrize(
+    ("fields", "expected"),
+    [
+        ({}, ("model", "direct", "instantaneous", 9)),  # the default: the teacher's 10-step Euler sampler
+        ({"recursive_steps": 3}, ("model", "direct", "instantaneous", 3)),
+        ({"objective": "paper"}, ("data", "residual", "span", 2)),  # Algorithm 4 as written
+        ({"objective": "paper", "recursive_steps": 5}, ("data", "residual", "span", 5)),
+    ],
+)
+def test_the_objective_chooses_the_rcaf_target_and_recursive_steps_overrides_its_n(features, monkeypatch, fields, expected):
+    call = _captured_rcaf_calls(make_policy(features, **fields).train(), monkeypatch)
+    assert (call["anchor"], call["form"], call["tail"], call["recursive_steps"]) == expected
+    assert (call["anchor_ratio"], call["residual_clamp"]) == (0.2, 5.0)
+
+
+def test_the_default_puts_a_quarter_of_the_consistency_part_at_the_inference_query(state_features, monkeypatch):
+    batch = make_batch(batch_size=64, with_image=False)  # a consistency part of 16
+    default = _captured_rcaf_calls(make_policy(state_features).train(), monkeypatch, batch=batch)
+    t_start, span = default["t_start"], default["span"]
+    at_query = span == 1.0
+    assert torch.equal(t_start[at_query], torch.zeros(int(at_query.sum())))  # exactly (t_s, dt) = (0, 1)
+    assert 0 < int(at_query.sum()) < 16  # a share of the part (each sample with probability 1/4), not all of it
+    # The rest keeps dt ~ U[dt_min, 1] and t_s ~ U[0, 1 - dt].
+    rest_t, rest_span = t_start[~at_query], span[~at_query]
+    assert bool((rest_span >= 0.05).all()) and bool((rest_t >= 0).all()) and bool((rest_t + rest_span <= 1).all())
+    # The paper samples every span uniformly: none lands exactly on the query.
+    paper = _captured_rcaf_calls(make_policy(state_features, objective="paper").train(), monkeypatch, batch=batch)
     assert not bool((paper["span"] == 1.0).any())
 
 
-def test_flowmap_recipe_reaches_the_target_and_logs_its_diagnostics(features, monkeypatch):
-    policy = make_policy(features, rcaf_anchor="model", rcaf_form="direct")
-    call = _captured_rcaf_calls(policy, monkeypatch)
-    assert (call["anchor"], call["form"], call["anchor_weight"]) == ("model", "direct", 1.0)
-    info = call["info"]
-    assert {"rcaf_anchor_gap_rms", "rcaf_target_rms", "loss_rcaf"} <= set(info)
-    assert "rcaf_xi_max" not in info  # the direct form has no residual
-    paper = _captured_rcaf_calls(make_policy(features, **PAPER_OBJECTIVE), monkeypatch)["info"]
-    assert {"rcaf_xi_max", "rcaf_xi_clamped_frac"} <= set(paper) and "rcaf_anchor_gap_rms" not in paper
+def test_the_paper_logs_its_residual_correction_and_how_often_the_clamp_bounds_it(state_features, monkeypatch):
+    for clamp in (5.0, 1e-3):
+        policy = make_policy(state_features, objective="paper", residual_clamp=clamp).train()
+        randomise_heads(policy)
+        call = _captured_rcaf_calls(policy, monkeypatch)
+        xi, info = call["out"].xi.abs(), call["info"]
+        assert info["rcaf_xi_max"] == pytest.approx(xi.max().item())
+        assert info["rcaf_xi_clamped_frac"] == pytest.approx((xi >= clamp).float().mean().item())
+        assert info["rcaf_target_rms"] == pytest.approx(call["out"].v_target.square().mean().sqrt().item())
+    assert info["rcaf_xi_clamped_frac"] > 0.5 and info["rcaf_xi_max"] == pytest.approx(1e-3)  # a tight clamp bites
 
 
-def test_instantaneous_tail_reaches_the_target(features, monkeypatch):
-    call = _captured_rcaf_calls(make_policy(features, rcaf_anchor="model", rcaf_tail="instantaneous"), monkeypatch)
-    assert call["tail"] == "instantaneous"
-    assert _captured_rcaf_calls(make_policy(features, **PAPER_OBJECTIVE), monkeypatch)["tail"] == "span"
-    distill = _captured_rcaf_calls(make_policy(features, **DISTILL_OBJECTIVE), monkeypatch)
-    assert (distill["tail"], distill["anchor"], distill["form"], distill["recursive_steps"]) == (
-        "instantaneous", "model", "direct", 9
-    )
+def test_the_default_logs_how_far_the_teachers_velocity_is_from_the_samples(state_features, monkeypatch):
+    policy = make_policy(state_features).train()
+    randomise_heads(policy)
+    batch = make_batch(batch_size=16, with_image=False)
+    call = _captured_rcaf_calls(policy, monkeypatch, batch=batch)
+    x1 = batch["action"][12:]
+    x0 = torch.randn(batch["action"].shape, generator=policy.training_generator(torch.device("cpu")))[12:]
+    gap = (call["out"].v_anchor - (x1 - x0)).square().mean().sqrt().item()
+    assert call["info"]["rcaf_anchor_gap_rms"] == pytest.approx(gap) and gap > 0
 
 
-def test_scheduled_anchor_weight_follows_the_optimizer_step(features, monkeypatch):
-    policy = make_policy(features, rcaf_anchor="scheduled", rcaf_anchor_warmup_steps=4)
-    assert policy.anchor_weight() == 0.0
-    policy.optimizer_step.fill_(2)
-    assert _captured_rcaf_calls(policy, monkeypatch)["anchor_weight"] == 0.5
-    policy.optimizer_step.fill_(10)
-    assert policy.anchor_weight() == 1.0
+@pytest.mark.parametrize("objective", ["default", "paper", "maniflow"])
+def test_the_objective_chooses_the_consistency_distance(state_features, monkeypatch, objective):
+    """The default regresses the consistency part with absolute error, the paper and ManiFlow with squared error."""
+    calls = []
+    real = losses.rcaf_loss
+
+    def spy(v_pred, v_target, valid=None, **kw):
+        calls.append((v_pred.detach(), v_target, valid, kw))
+        return real(v_pred, v_target, valid, **kw)
+
+    monkeypatch.setattr(losses, "rcaf_loss", spy)
+    policy = make_policy(state_features, objective=objective).train()
+    randomise_heads(policy)
+    policy.optimizer_step.fill_(1000)  # past the default's warm-up: the teacher's own target
+    _, info = policy.forward(make_batch(with_image=False))
+    ((pred, target, valid, kw),) = calls
+    distance = "l1" if objective == "default" else "l2"
+    assert kw == {"distance": distance} and pred.shape == target.shape == (2, 16, ACTION_DIM)
+    error = (pred - target).abs() if distance == "l1" else (pred - target).square()
+    key = "loss_maniflow" if objective == "maniflow" else "loss_rcaf"
+    assert info[key] == pytest.approx(losses.masked_mean(error, valid).mean().item(), rel=1e-5)
 
 
-def test_shared_noise_cfm_engages_its_hinge(features):
-    policy = make_policy(features, cfm_negatives="shared_noise", cfm_margin=10.0)
-    _, info = policy.forward(make_batch(batch_size=16))
-    assert info["cfm_hinge_active_frac"] == 1.0
+def test_maniflow_regresses_onto_its_target_at_its_time_grid(state_features, monkeypatch):
+    policy = make_policy(state_features, objective="maniflow").train()
+    randomise_heads(policy)
+    calls = []
+    original = losses.maniflow_target
+
+    def spy(teacher, x0, x1, t, dt):
+        calls.append((t.clone(), dt.clone(), *original(teacher, x0, x1, t, dt)))
+        return calls[-1][2:]
+
+    monkeypatch.setattr(losses, "maniflow_target", spy)
+    batch = make_batch(batch_size=64, with_image=False)  # a consistency part of 16
+    sizes, io = record_ditx_calls(policy.model.ditx)
+    _, info = policy.forward(batch)
+    ((t, dt, x_t, v_target),) = calls
+    # Start times on ManiFlow's grid {0, 0.1, ..., 0.9}, steps dt ~ U[0, 1), and the student queried at (x_t, t, dt).
+    grid = torch.tensor([i / 10 for i in range(10)])
+    assert bool(torch.isin(t, grid).all()) and bool(((dt >= 0) & (dt < 1)).all())
+    part = slice(48 + 48, 48 + 48 + 16)  # after the flow part's t_a and t_b rows
+    assert sizes == [48 + 48 + 16]
+    assert torch.equal(io["x"][part], x_t) and torch.equal(io["t"][part], t) and torch.equal(io["dt"][part], dt)
+    assert info["loss_maniflow"] == pytest.approx(F.mse_loss(io["v"][part], v_target).item(), rel=1e-5)
 
 
-def test_consistency_warmup_moves_the_target_from_the_ot_velocity_to_the_teachers(state_features, monkeypatch):
-    policy = make_policy(state_features, **{**PAPER_OBJECTIVE, "consistency_warmup_steps": 100}).train()
+def test_the_default_warms_its_target_up_from_the_ot_velocity_over_500_steps(state_features, monkeypatch):
+    policy = make_policy(state_features).train()
     randomise_heads(policy)
     captured = []
     real = losses.rcaf_loss
@@ -731,175 +805,119 @@ def test_consistency_warmup_moves_the_target_from_the_ot_velocity_to_the_teacher
     x0 = torch.randn(x1.shape, generator=policy.training_generator(torch.device("cpu")))
     n_flow = round(8 * policy.config.flow_batch_ratio)
     torch.testing.assert_close(data, (x1 - x0)[n_flow:])
-    # The schedule itself: linear over consistency_warmup_steps optimizer steps, then 1.
+    # The weight the step logs ramps linearly over the first 500 optimizer steps, then stays at 1.
     monkeypatch.undo()
-    for step, expected in ((0, 0.0), (25, 0.25), (100, 1.0), (400, 1.0)):
+    for step, expected in ((0, 0.0), (125, 0.25), (250, 0.5), (500, 1.0), (2000, 1.0)):
         policy.optimizer_step.fill_(step)
-        assert policy.consistency_target_weight() == expected
-    assert make_policy(state_features, **PAPER_OBJECTIVE).consistency_target_weight() == 1.0  # off in the paper
-    # The default warms up over 500 steps (DEFAULT_OBJECTIVE): the OT velocity alone at step 0.
-    default = make_policy(state_features)
-    assert default.config.consistency_warmup_steps == 500 and default.consistency_target_weight() == 0.0
-    default.optimizer_step.fill_(250)
-    assert default.consistency_target_weight() == 0.5
+        assert policy.forward(batch)[1]["consistency_target_weight"] == expected
+    # The paper has no warm-up: the teacher's target from the first step.
+    paper = make_policy(state_features, objective="paper").train()
+    assert paper.consistency_target_weight() == 1.0
+    assert "consistency_target_weight" not in paper.forward(batch)[1]
 
 
-def test_consistency_loss_l1_regresses_the_consistency_part_with_absolute_error(state_features, monkeypatch):
-    calls = []
-    real = losses.rcaf_loss
-
-    def spy(v_pred, v_target, valid=None, **kw):
-        calls.append((v_pred.detach(), v_target, valid, kw))
-        return real(v_pred, v_target, valid, **kw)
-
-    monkeypatch.setattr(losses, "rcaf_loss", spy)
-    batch = make_batch(with_image=False)
-    infos = {}
-    for distance in ("l2", "l1"):
-        policy = make_policy(state_features, consistency_loss=distance).train()
-        randomise_heads(policy)
-        _, infos[distance] = policy.forward(batch)
-    (p2, t2, m2, kw2), (p1, t1, m1, kw1) = calls
-    assert kw2 == {"distance": "l2"} and kw1 == {"distance": "l1"}
-    # The same step, targets and predictions (same seed and weights): only the distance differs.
-    torch.testing.assert_close(t1, t2)
-    torch.testing.assert_close(p1, p2)
-    assert infos["l1"]["loss_rcaf"] == pytest.approx(losses.masked_mean((p1 - t1).abs(), m1).mean().item(), rel=1e-5)
-    assert infos["l2"]["loss_rcaf"] == pytest.approx(losses.masked_mean((p2 - t2).square(), m2).mean().item(), rel=1e-5)
-    assert infos["l1"]["loss_rcaf"] != pytest.approx(infos["l2"]["loss_rcaf"])
-
-
-def test_energy_term_compares_the_one_step_map_with_the_teachers_chunks_per_observation(state_features, monkeypatch):
+def test_the_default_scores_the_one_step_map_on_the_demonstrated_chunk(state_features, monkeypatch):
     batch = make_batch(batch_size=8, with_image=False)
+    batch["action_is_pad"][7, 12:] = True
     calls = spy_on_energy_distance(monkeypatch)
-    runs = {}
-    for weight in (0.0, 2.0):
-        policy = make_policy(
-            state_features, energy_weight=weight, energy_draws=3, energy_power=1.5, energy_reference="teacher"
-        ).train()
-        randomise_heads(policy)
-        policy.optimizer_step.fill_(1000)  # past the warm-up: the teacher's own target
-        sizes, io = record_ditx_calls(policy.model.ditx)
-        teacher = count_calls(policy.ema_model.ditx)
-        runs[weight] = (*policy.forward(batch), sizes, io, teacher[0])
-    (loss0, info0, sizes0, _, teacher0), (loss2, info2, sizes2, io, teacher2) = runs[0.0], runs[2.0]
-    assert len(calls) == 1 and "loss_energy" not in info0
-    samples, reference, valid, value, power = calls[0]
-    assert power == 1.5  # the config's exponent reaches the term
-    # 6 flow samples at t_a and t_b + the 2-sample consistency part + 3 draws for each of its 2 observations,
-    # still one student call; the draws join the teacher's target calls instead of adding calls.
-    assert sizes0 == [6 + 6 + 2] and sizes2 == [6 + 6 + 2 + 6]
-    assert teacher0 == teacher2
-    # The rest of the step is unchanged (the draws come last), and the term is added with its weight.
-    assert info2["loss_rcaf"] == pytest.approx(info0["loss_rcaf"], rel=1e-6)
-    for diagnostic in ("rcaf_target_rms", "rcaf_anchor_gap_rms"):  # the part's own draws, not the energy draws
-        assert info2[diagnostic] == pytest.approx(info0[diagnostic], rel=1e-6)
-    torch.testing.assert_close(loss2, loss0 + 2.0 * value)
-    assert info2["loss_energy"] == pytest.approx(value.item())
-    # The student's chunks are its one-step map x0 + v(x0, 0, 1) from the draws, grouped per observation,
-    # the teacher's carry no gradient, and the groups' masks are their observations' real steps.
-    assert samples.shape == reference.shape == (2, 3, policy.config.horizon, ACTION_DIM)
-    draws = slice(14, 20)
-    assert torch.equal(io["t"][draws], torch.zeros(6)) and torch.equal(io["dt"][draws], torch.ones(6))
-    torch.testing.assert_close(samples.detach().reshape(6, *samples.shape[2:]), (io["x"] + io["v"])[draws])
-    assert samples.requires_grad and not reference.requires_grad
-    assert not torch.equal(reference[:, 0], reference[:, 1])  # fresh noise per draw
-    assert torch.equal(valid, ~batch["action_is_pad"][6:])
-
-
-def test_energy_term_against_the_data_scores_the_one_step_map_on_the_demonstrated_chunk(state_features, monkeypatch):
-    batch = make_batch(batch_size=8, with_image=False)
-    calls = spy_on_energy_distance(monkeypatch)
-    runs = {}
-    for reference_kind in ("teacher", "data"):
-        policy = make_policy(state_features, energy_weight=2.0, energy_draws=3, energy_reference=reference_kind)
-        policy.train()
-        randomise_heads(policy)
-        policy.optimizer_step.fill_(1000)
-        sizes, io = record_ditx_calls(policy.model.ditx)
-        teacher_rows, _ = record_ditx_calls(policy.ema_model.ditx)
-        runs[reference_kind] = (*policy.forward(batch), sizes, io, teacher_rows)
-    (_, info_t, sizes_t, _, rows_t), (_, info_d, sizes_d, io, rows_d) = runs["teacher"], runs["data"]
-    samples, reference, valid, value, _ = calls[1]
-    # The same student rows (the part's 2 + 3 draws for each of its 2 observations), but the draws stay out of
-    # the teacher's target calls: each call has the part's 2 rows only.
-    assert sizes_t == sizes_d == [6 + 6 + 2 + 6]
-    assert all(rows == 2 for rows in rows_d) and sum(rows_t) == sum(rows_d) + 6 * len(rows_t)
-    # The rest of the step is the teacher reference's own (same draws), and the term is added with its weight.
-    assert info_d["loss_rcaf"] == pytest.approx(info_t["loss_rcaf"], rel=1e-6)
-    assert info_d["loss_energy"] == pytest.approx(value.item()) and info_d["loss_energy"] != info_t["loss_energy"]
-    # The student's one-step chunks from the draws, against each observation's demonstrated chunk (one sample).
-    assert samples.shape == (2, 3, policy.config.horizon, ACTION_DIM)
-    draws = slice(14, 20)
-    assert torch.equal(io["t"][draws], torch.zeros(6)) and torch.equal(io["dt"][draws], torch.ones(6))
-    torch.testing.assert_close(samples.detach().reshape(6, *samples.shape[2:]), (io["x"] + io["v"])[draws])
+    policy = make_policy(state_features).train()
+    randomise_heads(policy)
+    policy.optimizer_step.fill_(1000)
+    sizes, io = record_ditx_calls(policy.model.ditx)
+    teacher_rows, _ = record_ditx_calls(policy.ema_model.ditx)
+    _, info = policy.forward(batch)
+    ((samples, reference, valid, value),) = calls
+    # 8 draws for each of the consistency part's 2 observations join the student's one call; the teacher's calls
+    # have the part's 2 rows only (the reference is the data, so the draws cost the teacher nothing).
+    assert sizes == [6 + 6 + 2 + 16] and teacher_rows == [2] * 10
+    # The student's chunks are its one-step map x0 + v(x0, 0, 1) from the draws, grouped per observation and
+    # conditioned on it, against that observation's demonstrated chunk, on its real steps.
+    assert samples.shape == (2, 8, policy.config.horizon, ACTION_DIM)
+    draws = slice(14, 30)
+    assert torch.equal(io["t"][draws], torch.zeros(16)) and torch.equal(io["dt"][draws], torch.ones(16))
+    torch.testing.assert_close(samples.detach().reshape(16, *samples.shape[2:]), (io["x"] + io["v"])[draws])
+    assert torch.equal(io["cond"][draws], io["cond"][12:14].repeat_interleave(8, dim=0))
+    assert not torch.equal(samples[:, 0], samples[:, 1])  # fresh noise per draw
     assert torch.equal(reference, batch["action"][6:, None]) and samples.requires_grad
     assert torch.equal(valid, ~batch["action_is_pad"][6:])
+    assert info["loss_energy"] == pytest.approx(value.item())
     # The energy score of one demo: 2 E||X - y|| - E||X - X'|| (RMS distances on the real steps).
-    mask = valid[:, None, :, None].float()
+    mask = valid[:, :, None].float()
     count = valid.sum(dim=1).float() * ACTION_DIM
 
     def rms(a, b):
-        return (((a - b) * mask[:, 0]).square().sum(dim=(-2, -1)) / count).sqrt()
+        return (((a - b) * mask).square().sum(dim=(-2, -1)) / count).sqrt()
 
-    pull = torch.stack([rms(samples[:, i], reference[:, 0]) for i in range(3)]).mean(dim=0)
-    push = torch.stack([rms(samples[:, i], samples[:, j]) for i in range(3) for j in range(3) if i != j]).mean(dim=0)
+    pull = torch.stack([rms(samples[:, i], reference[:, 0]) for i in range(8)]).mean(dim=0)
+    push = torch.stack([rms(samples[:, i], samples[:, j]) for i in range(8) for j in range(8) if i != j]).mean(dim=0)
     torch.testing.assert_close(value, (2 * pull - push).mean())
 
 
-def test_energy_term_trains_with_the_rcaf_target_only(state_features):
-    batch = make_batch(batch_size=8, with_image=False)
-    # The default's weight 1 on plain flow matching and on ManiFlow's target: no draws, no term, no error.
-    for fields in ({"use_rcaf": False, "use_dtfc": False, "use_cfm": False}, {"consistency_target": "maniflow"}):
-        policy = make_policy(state_features, **fields).train()
-        assert policy.config.energy_weight == 1.0 and not policy.energy_active()
-        _, info = policy.forward(batch)
-        assert "loss_energy" not in info
-    _, info = make_policy(state_features).train().forward(batch)
-    assert "loss_energy" in info  # the default trains it
+@pytest.mark.parametrize(
+    "fields",
+    [{"objective": "paper"}, {"objective": "maniflow"}, {"objective": "flow_matching"}, {"use_rcaf": False}],
+    ids=["paper", "maniflow", "flow_matching", "default-without-rcaf"],
+)
+def test_only_the_default_with_its_consistency_part_trains_the_energy_score(state_features, monkeypatch, fields):
+    calls = spy_on_energy_distance(monkeypatch)
+    _, info = make_policy(state_features, **fields).train().forward(make_batch(batch_size=8, with_image=False))
+    assert "loss_energy" not in info and not calls
 
 
-def test_energy_term_starts_at_energy_start_step(state_features):
-    batch = make_batch(batch_size=8, with_image=False)
-    off = make_policy(state_features, energy_weight=0.0).train()
-    late = make_policy(state_features, energy_weight=1.0, energy_draws=2, energy_start_step=1200).train()
-    randomise_heads(off)
-    late.load_state_dict(off.state_dict())
-    for policy in (off, late):
-        policy.optimizer_step.fill_(1000)
-    # Before the start the step is the default's own: same loss, no draws in the student's call.
-    sizes = []
-    hook = late.model.ditx.register_forward_pre_hook(lambda m, a: sizes.append(a[0].shape[0]))
-    (loss_off, info_off), (loss_late, info_late) = off.forward(batch), late.forward(batch)
-    assert not late.energy_active() and "loss_energy" not in info_late and sizes == [14]
-    torch.testing.assert_close(loss_late, loss_off)
-    late.optimizer_step.fill_(1200)
-    _, info_on = late.forward(batch)
-    assert late.energy_active() and "loss_energy" in info_on and sizes[-1] == 14 + 4
-    hook.remove()
+# ========= random crops =========
 
 
-def test_episode_noise_starts_every_chunk_of_an_episode_from_the_same_noise(features):
+def find_crop(crop: torch.Tensor, image: torch.Tensor) -> tuple[int, int] | None:
+    """The (top, left) at which `crop` (T, 3, h, w) is a window of `image` (T, 3, H, W), if any."""
+    h, w = crop.shape[-2:]
+    for top in range(image.shape[-2] - h + 1):
+        for left in range(image.shape[-1] - w + 1):
+            if torch.equal(image[..., top : top + h, left : left + w], crop):
+                return top, left
+    return None
+
+
+def test_the_teacher_builds_its_target_from_the_students_random_crop(features, monkeypatch):
+    policy = make_policy(features, crop_shape=(24, 24)).train()
+    seen = {"student": [], "teacher": []}
+    for name, model in (("student", policy.model), ("teacher", policy.ema_model)):
+
+        def spy(batch, cropped=False, _name=name, _forward=model.encoder.forward):
+            seen[_name].append((batch["observation.images.top"].clone(), cropped))
+            return _forward(batch, cropped=cropped)
+
+        monkeypatch.setattr(model.encoder, "forward", spy)
+    batch = make_batch(batch_size=16)
+    images = batch["observation.images.top"]
+    n_flow = 12
+    policy.forward(batch)
+    ((student, student_cropped),) = seen["student"]
+    ((teacher, teacher_cropped),) = seen["teacher"]
+    assert student_cropped and teacher_cropped and student.shape == (16, 2, 3, 24, 24)
+    # The consistency part's target is built from the view its prediction is made from ...
+    assert torch.equal(teacher, student[n_flow:])
+    # ... a random crop of each sample's image (one offset for its two steps), not the centre crop of acting.
+    offsets = [find_crop(student[i], images[i]) for i in range(16)]
+    assert None not in offsets
+    assert any(offsets[i] != (4, 4) for i in range(n_flow, 16))
+    assert len(set(offsets)) > 1
+    # Outside training (a validation loss) both see the centre crop, as when acting.
+    policy.eval()
+    for calls in seen.values():
+        calls.clear()
+    policy.forward(batch)
+    ((student, _),), ((teacher, _),) = seen["student"], seen["teacher"]
+    assert torch.equal(student, images[..., 4:28, 4:28]) and torch.equal(teacher, images[n_flow:, ..., 4:28, 4:28])
+
+
+def test_acting_encodes_the_centre_crop(features):
+    policy = make_policy(features, crop_shape=(24, 24)).eval()
+    randomise_heads(policy)
     frame = single_frame(2)
-
-    def two_chunks(policy):
-        steps = policy.config.n_action_steps
-        actions = torch.stack([policy.select_action(frame) for _ in range(2 * steps)], dim=1)
-        return actions[:, :steps], actions[:, steps:]
-
-    fresh = make_policy(features).eval()
-    randomise_heads(fresh)
-    first, second = two_chunks(fresh)
-    assert not torch.allclose(first, second)  # a new draw per chunk: the same frame, another chunk
-
-    kept = make_policy(features, episode_noise=True, noise_scale=0.5).eval()
-    kept.load_state_dict(fresh.state_dict())
-    torch.manual_seed(5)
-    first, second = two_chunks(kept)
-    torch.testing.assert_close(first, second)  # the same frame and the same x0: the same chunk
-    torch.manual_seed(5)
-    expected = kept.predict_action_chunk(frame, noise=0.5 * torch.randn(2, kept.config.horizon, ACTION_DIM))
-    torch.testing.assert_close(first, expected)  # noise_scale applies to the episode's draw
-    kept.reset()
-    after_reset, _ = two_chunks(kept)
-    assert not torch.allclose(after_reset, first)  # the next episode draws its own
+    noise = torch.randn(2, policy.config.horizon, ACTION_DIM)
+    model = policy.ema_model
+    with torch.no_grad():
+        window = policy._observation_window(frame)
+        centre = {**window, "observation.images.top": window["observation.images.top"][..., 4:28, 4:28]}
+        expected = noise + model.velocity(noise, torch.zeros(2), torch.ones(2), model.encode(centre, cropped=True))
+    torch.testing.assert_close(policy.predict_action_chunk(frame, noise=noise), expected[:, : policy.config.n_action_steps])

@@ -27,7 +27,6 @@ COMMON = [
     "--policy.dim_model=32",
     "--policy.freq_warmup_steps=3",
     "--policy.scheduler_warmup_steps=0",
-    "--policy.scheduler_decay_steps=1",
     "--wandb.enable=false",
     "--seed=3",
 ]
@@ -37,10 +36,10 @@ def losses_in(log: str) -> dict[int, str]:
     return {int(m.group(1)): m.group(2) for m in re.finditer(r"step:(\d+) .*?loss:([0-9.]+)", log)}
 
 
-# With teacher_freeze_step=2 the run resumes exactly at the freeze: the copy of the EMA into the student and
-# the frozen EMA must come out as in the uninterrupted run.
-@pytest.mark.parametrize("extra", [[], ["--policy.teacher_freeze_step=2"]], ids=["one-stage", "freeze-at-resume"])
+@pytest.mark.parametrize("extra", [[], ["--policy.crop_shape=[24,24]"]], ids=["one-stage", "random-crops"])
 def test_resumed_run_equals_uninterrupted_run(image_dataset, tmp_path, extra):
+    # With crop_shape the training step's random crops come from the step's seeded generator too, so a resumed
+    # run crops as the uninterrupted one does.
     train = lerobot_cli("lerobot-train")
     data = f"--dataset.root={image_dataset}"
     common = [*COMMON, *extra]
@@ -62,8 +61,3 @@ def test_resumed_run_equals_uninterrupted_run(image_dataset, tmp_path, extra):
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=1e-6, msg=key)
     assert int(b["optimizer_step"]) == 4
-    if extra:  # frozen from step 2 on: the EMA saved at step 4 is the one saved at step 2
-        frozen = load_file(tmp_path / "half" / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors")
-        ema = [k for k in a if k.startswith("ema_model.")]
-        assert ema and all(torch.equal(a[k], frozen[k]) for k in ema)
-        assert any(not torch.equal(a[k], frozen[k]) for k in a if k.startswith("model."))

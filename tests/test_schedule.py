@@ -39,31 +39,18 @@ def test_wsd_without_decay_is_constant_after_the_warm_up():
     assert warmup_stable_decay_factor(10_000, 300, warmup_steps=0, decay_fraction=0.0, final_ratio=0.0) == 1.0
 
 
-def test_config_picks_the_schedule_and_a_short_cosine_run_decays_early():
-    assert OneStepFlowConfig().scheduler_type == "wsd"  # the measured default (the paper: a cosine decay)
-    cosine = OneStepFlowConfig(optimizer_lr=2e-4, scheduler_type="cosine").get_scheduler_preset()
-    wsd = OneStepFlowConfig(optimizer_lr=2e-4, scheduler_type="wsd", scheduler_decay_fraction=0.2).get_scheduler_preset()
-    assert cosine.type == "cosine_decay_with_warmup" and wsd.type == "onestep_warmup_stable_decay"
-    assert (wsd.peak_lr, wsd.decay_lr, wsd.decay_fraction) == (2e-4, 5e-6, 0.2)
+def test_the_objective_picks_the_schedule_and_the_papers_cosine_decays_early_in_a_short_run():
+    default = OneStepFlowConfig(optimizer_lr=2e-4).get_scheduler_preset()
+    paper = OneStepFlowConfig(optimizer_lr=2e-4, objective="paper").get_scheduler_preset()
+    assert (default.peak_lr, default.decay_lr, default.decay_fraction) == (2e-4, 5e-6, 0.1)
+    assert (paper.peak_lr, paper.decay_lr) == (2e-4, 5e-6)
     # Why the choice matters: at mid-run of a 1,000-step run the cosine is at half its peak, wsd at the peak.
-    assert rates(cosine, 1000)[500] < 1.1e-4 and rates(wsd, 1000)[500] == pytest.approx(2e-4)
-
-
-@pytest.mark.parametrize(
-    ("field", "value"), [("scheduler_type", "linear"), ("scheduler_decay_fraction", 1.5), ("scheduler_decay_lr", -1.0)]
-)
-def test_invalid_schedule_fields_are_named(field, value):
-    with pytest.raises(Exception, match=f"OneStepFlowConfig.{field}={value!r} is invalid"):
-        OneStepFlowConfig(**{field: value})
+    cosine, wsd = rates(paper, 1000), rates(default, 1000)
+    assert cosine[500] < 1.1e-4 and wsd[500] == pytest.approx(2e-4)
+    # Both end at the decay rate.
+    assert cosine[-1] == pytest.approx(5e-6, rel=0.05) and wsd[-1] == pytest.approx(5e-6, rel=0.05)
 
 
 def test_wsd_scheduler_config_rejects_a_bad_fraction():
     with pytest.raises(ValueError, match="decay_fraction"):
         WarmupStableDecaySchedulerConfig(decay_fraction=-0.1)
-
-
-def test_the_papers_benchmark_recipe_keeps_its_cosine_schedule():
-    from lerobot_onestep.sim.methods import resolve_method
-
-    assert "--policy.scheduler_type=cosine" in resolve_method("onestep_flow_paper", "bench").train_flags
-    assert not any("scheduler_type" in f for f in resolve_method("onestep_flow", "bench").train_flags)
