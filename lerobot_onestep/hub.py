@@ -250,7 +250,7 @@ def _training_data_section(
         if cfg.optimizer is not None:
             lines.append(f"- Optimizer: {cfg.optimizer.type}, learning rate {cfg.optimizer.lr}")
         elif cfg.use_policy_training_preset:
-            lines.append(f"- Optimizer: the policy's preset, AdamW, learning rate {config.optimizer_lr}")
+            lines.append(f"- Optimizer: the policy's preset, AdamW, learning rate {config.peak_lr}")
     else:
         lines.append("- Training steps and batch size: not recorded")
     lines.append(f"- Software: lerobot {lerobot_version}, {DISTRIBUTION} {plugin_version}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes.util
 import os
 import shutil
 import subprocess
@@ -120,6 +121,19 @@ def make_batch(batch_size: int = 8, n_obs: int = 2, horizon: int = 16, with_imag
     if with_image:
         batch["observation.images.top"] = torch.rand(batch_size, n_obs, *IMAGE_SHAPE, generator=g)
     return batch
+
+
+def require_offscreen_gl() -> None:
+    """Skip the calling test, naming the system library, where MuJoCo's offscreen backend has none to load.
+
+    The envs render through `MUJOCO_GL` (egl unless set; osmesa is the software fallback), whose shared
+    library pip cannot install. Only that library's absence skips: once it is found, any error while
+    rendering is the code's and fails the test.
+    """
+    backend = os.environ.get("MUJOCO_GL", "egl").lower()
+    library = {"egl": "EGL", "osmesa": "OSMesa"}.get(backend)
+    if library is not None and ctypes.util.find_library(library) is None:
+        pytest.skip(f"lib{library} is not installed, so MuJoCo (MUJOCO_GL={backend}) cannot render offscreen")
 
 
 def lerobot_cli(name: str) -> str:

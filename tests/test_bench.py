@@ -25,6 +25,7 @@ from lerobot_onestep.bench.latency import (
     run_latency,
 )
 from lerobot_onestep.bench.objective_cost import run_objective_cost
+from lerobot_onestep.configuration_onestep_flow import PAPER_LR
 
 from conftest import TINY_MODEL
 
@@ -53,59 +54,37 @@ def test_resolve_sizes_names_and_overrides():
         raise AssertionError("an unknown size name must raise")
 
 
-def test_objective_cost_tiny_gives_positive_times_and_their_ratio(tmp_path):
+def test_objective_cost_times_each_objective_against_flow_matching(tmp_path):
     path = tmp_path / "objective_cost.json"
     result = run_objective_cost(
         sizes={"tiny": TINY_MODEL}, batch_size=8, steps=2, warmup=1, json_path=path, verbose=False
     )
     entry = result["sizes"]["tiny"]
-    for variant in ("full", "plain"):
-        assert math.isfinite(entry["ms_per_step"][variant]) and entry["ms_per_step"][variant] > 0
-        assert len(entry["ms_samples"][variant]) == 2
-    assert entry["ratio_full_over_plain"] == entry["ms_per_step"]["full"] / entry["ms_per_step"]["plain"]
+    assert list(entry["ms_per_step"]) == ["default", "paper", "flow_matching"]
+    for objective, ms in entry["ms_per_step"].items():
+        assert math.isfinite(ms) and ms > 0
+        assert len(entry["ms_samples"][objective]) == 2
+        assert entry["ratio_over_flow_matching"][objective] == ms / entry["ms_per_step"]["flow_matching"]
+    assert entry["target_met"] == (entry["ratio_over_flow_matching"]["paper"] <= 2.0)
+    assert result["target"] == "paper/flow_matching <= 2.0" and result["target_met"] == entry["target_met"]
     assert entry["params"] > 0 and entry["batch_size"] == 8
-    # The full objective: one batched student call + RCAF's 1 + recursive_steps (2) teacher calls.
-    assert entry["breakdown_ms"]["full"]["student_ditx_calls"] == 1
-    assert entry["breakdown_ms"]["full"]["teacher_ditx_calls"] == 3
-    assert entry["breakdown_ms"]["plain"]["teacher_ditx_calls"] == 0
+    calls = {objective: b["teacher_ditx_calls"] for objective, b in entry["breakdown_ms"].items()}
+    # The paper's RCAF: 1 long-span + recursive_steps (2) teacher calls; the default's distillation target:
+    # 1 anchor + 9 tail calls (its 10-step Euler sampler); flow matching has no teacher.
+    assert calls == {"default": 10, "paper": 3, "flow_matching": 0}
+    # Every objective makes one batched student call.
+    assert {b["student_ditx_calls"] for b in entry["breakdown_ms"].values()} == {1}
+    # The default's energy draws and teacher calls cost more network FLOPs than the paper's objective.
+    flops = entry["flop_ratio_over_flow_matching"]
+    assert flops["flow_matching"] == 1.0 < flops["paper"] < flops["default"]
     assert {"platform", "torch", "torch_threads"} <= set(result["machine"])
-    assert json.loads(path.read_text())["sizes"]["tiny"]["params"] == entry["params"]
-
-
-def test_objective_cost_times_further_recipes_beside_the_two_objectives():
-    result = run_objective_cost(
-        sizes={"tiny": TINY_MODEL}, batch_size=8, steps=1, warmup=0, verbose=False, recipes=("meanflow",)
-    )
-    entry = result["sizes"]["tiny"]
-    assert set(entry["ms_per_step"]) == {"full", "plain", "meanflow"}
-    assert entry["ratio_over_plain"]["meanflow"] == entry["ms_per_step"]["meanflow"] / entry["ms_per_step"]["plain"]
-    assert entry["ratio_over_plain"]["full"] == entry["ratio_full_over_plain"]
-    # MeanFlow's model velocity v(x, t, 0), then one jvp through the teacher (one more call of its DiTX).
-    assert entry["breakdown_ms"]["meanflow"]["teacher_ditx_calls"] == 2
-    assert entry["flop_ratio_over_plain"]["meanflow"] > 1
-    with pytest.raises(ValueError, match="recipes"):
-        run_objective_cost(sizes={"tiny": TINY_MODEL}, recipes=("bogus",), verbose=False)
-
-
-def test_objective_cost_of_the_energy_term_keeps_the_distillation_recipes_teacher_calls():
-    recipes = ("distill", "energy", "energy_data", "energy_data_d8")
-    result = run_objective_cost(
-        sizes={"tiny": TINY_MODEL}, batch_size=8, steps=1, warmup=0, verbose=False, recipes=recipes
-    )
-    entry = result["sizes"]["tiny"]
-    # Its draws join the 10 teacher calls of the distillation target, and add FLOPs for their chunks; against
-    # the demonstrated chunk they add the student's rows only, so fewer FLOPs than against the teacher.
-    assert {entry["breakdown_ms"][name]["teacher_ditx_calls"] for name in recipes} == {10}
-    flops = entry["flop_ratio_over_plain"]
-    assert flops["distill"] < flops["energy_data"] < flops["energy"]
-    # 8 draws against the data: more student rows than 2, still no teacher rows.
-    assert flops["energy_data"] < flops["energy_data_d8"]
+    assert json.loads(path.read_text())["sizes"]["tiny"]["ms_per_step"] == entry["ms_per_step"]
 
 
 def test_objective_cost_with_camera_runs():
     result = run_objective_cost(sizes={"tiny": TINY_MODEL}, batch_size=4, steps=1, warmup=0, image=True, verbose=False)
     assert result["features"]["camera"] == "84x84"
-    assert result["sizes"]["tiny"]["ms_per_step"]["full"] > 0
+    assert all(ms > 0 for ms in result["sizes"]["tiny"]["ms_per_step"].values())
 
 
 def test_nfe_n_makes_exactly_n_ditx_calls_on_the_ema_model():
@@ -272,10 +251,15 @@ def test_diagnostics_writes_a_png_and_a_summary(tmp_path):
     result = run_diagnostics(steps=5, out=str(png), json_path=str(path), batch_size=8, model=TINY_MODEL, verbose=False)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads(path.read_text())["summary"]
+    # The paper's objective: RCAF's residual form logs xi (the default's direct form has none).
     for key in ("loss_total", "loss_flow", "loss_rcaf", "loss_dtfc", "spec_rel_err_low", "spec_rel_err_high",
                 "rcaf_xi_max", "cfm_hinge_active_frac", "cfm_l_neg_mean"):
         assert math.isfinite(summary[key]["first10"]) and math.isfinite(summary[key]["last10"])
+    assert "loss_energy" not in summary
     assert result["checks"]["all_finite"]
+    # It trains at the paper's learning rate, not the size rule's 5e-4 for this small model.
+    assert result["config"]["optimizer_lr"] == PAPER_LR
+    assert 0 < summary["lr"]["first10"] <= PAPER_LR
 
 
 def test_train_command_names_one_device_and_the_device_is_checked(monkeypatch, tmp_path):

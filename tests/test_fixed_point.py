@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
-from lerobot_onestep import losses
 from lerobot_onestep.bench import fixed_point
 from lerobot_onestep.bench.fixed_point import GaussianMixture, bimodal_chunks, fixed_point_prediction
 
@@ -72,10 +72,6 @@ def test_analysis_reports_the_blend_of_the_paper_and_maniflow() -> None:
     assert rows["exact flow map"]["mode_commitment"] == 1.0
     assert rows["model anchor, direct form (rho=0.2)"]["mode_commitment"] == 1.0
     assert rows["instantaneous tail, N=9 (rho=0.2)"]["mode_commitment"] == 1.0
-    # MeanFlow's target keeps the exact flow map (the data velocity up to the sample mean of 48 chunks).
-    for label in ("MeanFlow, data velocity x1 - x0", "MeanFlow, model velocity v(x, t, 0)"):
-        assert rows[label]["mode_commitment"] == 1.0
-    assert rows["MeanFlow, model velocity v(x, t, 0)"]["rms_to_flow_map"] < 1e-3
     assert rows["ManiFlow"]["mode_commitment"] == 0.0
     paper = rows["the paper's fixed point (data anchor, rho=0.2)"]["mode_commitment"]
     assert paper < 0.95
@@ -86,26 +82,8 @@ def test_analysis_reports_the_blend_of_the_paper_and_maniflow() -> None:
     assert "| ManiFlow | 0.00 | 1.00 |" in fixed_point.markdown(result)
 
 
-def test_exact_average_velocity_is_a_fixed_point_of_the_meanflow_target() -> None:
-    """With the exact span-conditioned field as the network, u = v + dt D u returns that field: the exact
-    average velocity (flow_{t -> t + dt}(x) - x) / dt is the target's fixed point, at any start and span."""
+def test_an_unknown_target_kind_is_refused_by_name() -> None:
     data = bimodal_chunks()
-    gen = torch.Generator().manual_seed(3)
-    n = 6
-    x0 = torch.randn((n, *data.means.shape[1:]), generator=gen, dtype=torch.float64)
-    x1 = data.sample(n, gen)
-    t = torch.tensor([0.0, 0.0, 0.2, 0.5, 0.3, 0.9], dtype=torch.float64)
-    dt = torch.tensor([1.0, 0.5, 0.8, 0.3, 0.05, 0.1], dtype=torch.float64)
-    teacher = data.teacher(steps=100)
-    x_t, v_target = losses.meanflow_target(teacher, x0, x1, t, dt, velocity="model")
-    exact = (data.flow(x_t, t, t + dt, steps=100) - x_t) / dt.reshape(-1, 1, 1)
-    torch.testing.assert_close(v_target, exact, rtol=0, atol=1e-5)
-    # With the data velocity the target is affine in x1; at t = 0 its mean over x1 is the target at the
-    # data's mean, and that is the exact average velocity too.
-    zeros = torch.zeros(n, dtype=torch.float64)
-    mean_x1 = (data.weights.reshape(-1, 1, 1) * data.means).sum(dim=0).expand_as(x0)
-    _, v_data = losses.meanflow_target(teacher, x0, mean_x1, zeros, dt, velocity="data")
-    torch.testing.assert_close(v_data, teacher(x0, zeros, dt), rtol=0, atol=1e-5)
-    # A field that is not the average velocity is moved by the target (the identity is not vacuous).
-    _, moved = losses.meanflow_target(lambda x, t, dt: teacher(x, t, 0 * dt), x0, x1, t, dt, velocity="model")
-    assert (moved - exact).abs().max() > 0.1
+    x0 = torch.zeros((2, *data.means.shape[1:]), dtype=torch.float64)
+    with pytest.raises(ValueError, match="'meanflow'.*expected 'rcaf' or 'maniflow'"):
+        fixed_point_prediction(data, x0, "meanflow", n_data=2, generator=torch.Generator().manual_seed(0))

@@ -14,17 +14,29 @@ from lerobot_onestep.modeling_onestep_flow import OneStepFlowPolicy
 
 
 @pytest.mark.parametrize("steps", [1, 4])
-def test_onestep_path_runs_from_the_noise_to_the_chunk_the_policy_samples(state_features, steps):
-    policy = OneStepFlowPolicy(OneStepFlowConfig(**TINY_MODEL, **state_features, num_inference_steps=steps)).eval()
-    for p in policy.ema_model.parameters():  # a non-zero head, so that each step moves the sample
+def test_onestep_path_is_the_euler_integration_of_the_emas_velocity_from_the_noise(state_features, steps):
+    cfg = OneStepFlowConfig(
+        **TINY_MODEL, **state_features, num_inference_steps=steps, use_ema_for_inference=True, use_rcaf=True
+    )
+    policy = OneStepFlowPolicy(cfg).eval()
+    for p in policy.ema_model.parameters():  # a non-zero head, and weights the student does not share
         torch.nn.init.normal_(p, std=0.05)
     batch = make_batch(batch_size=3, with_image=False)
     noise = torch.randn(3, 16, ACTION_DIM)
     path = sampling_path(policy, batch, noise)
     assert path.shape == (steps + 1, 3, 16, ACTION_DIM)
     assert torch.equal(path[0], noise)
-    window = policy._observation_window(batch)
-    assert torch.allclose(path[-1], policy.sample_chunk(window, noise=noise))
+    # By hand: x_{(i+1)/N} = x_{i/N} + (1/N) v_ema(x_{i/N}, t=i/N, span=1/N | obs), the span being the
+    # step an RCAF-trained network was taught to jump.
+    model = policy.ema_model
+    with torch.no_grad():
+        cond = model.encode(policy._observation_window(batch))
+        x, expected = noise, [noise]
+        for i in range(steps):
+            t, span = torch.full((3,), i / steps), torch.full((3,), 1 / steps)
+            x = x + model.velocity(x, t, span, cond) / steps
+            expected.append(x)
+    torch.testing.assert_close(path, torch.stack(expected))
     assert not torch.allclose(path[1], path[0])
 
 

@@ -17,6 +17,7 @@ from lerobot.envs.factory import make_env_config
 from lerobot.envs.utils import env_to_policy_features
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+from conftest import require_offscreen_gl
 from lerobot_onestep.sim import OneStepMetaworldEnvConfig
 from lerobot_onestep.sim.demos import generate_demos, read_demo_info
 from lerobot_onestep.sim.evaluate import (
@@ -134,11 +135,10 @@ def test_episode_terminates_on_success_and_truncates_at_episode_length():
 def test_pixels_state_adds_small_camera_images():
     cfg = OneStepMetaworldEnvConfig(task=TASK, obs_type="pixels_state", image_size=32)
     assert env_to_policy_features(cfg)["observation.images.corner2"].shape == (3, 32, 32)
+    require_offscreen_gl()
     env = MetaWorldEnv(TASK, obs_type="pixels_state", image_size=32)
     try:
         observation, _ = env.reset(seed=0)
-    except Exception as err:  # no offscreen OpenGL (EGL/OSMesa) on this machine
-        pytest.skip(f"offscreen rendering unavailable: {err}")
     finally:
         env.close()
     image = observation["pixels"]["corner2"]
@@ -196,6 +196,10 @@ def test_wilson_interval_matches_hand_computed_values():
     assert wilson_interval(10, 10) == pytest.approx((0.72246, 1.0), abs=1e-5)
     low, high = wilson_interval(5, 10)
     assert low == pytest.approx(0.23659, abs=1e-5) and high == pytest.approx(0.76341, abs=1e-5)
+    # Fifty episodes: half, all and none succeed.
+    assert wilson_interval(25, 50) == pytest.approx((0.36644, 0.63356), abs=1e-5)
+    assert wilson_interval(50, 50) == pytest.approx((0.92865, 1.0), abs=1e-5)
+    assert wilson_interval(0, 50) == pytest.approx((0.0, 0.07135), abs=1e-5)
     assert wilson_interval(0, 0) == (0.0, 1.0)
     # All or none: the bound at that end is exact, so an error bar is never negative (100/100 gave
     # 0.9999999999999999 before, and matplotlib refused the plot).
@@ -249,6 +253,7 @@ def test_pointcloud_observations_reach_the_dataset_and_the_lerobot_batch(tmp_pat
     from lerobot.envs.utils import preprocess_observation
     from lerobot_onestep.sim.pointcloud_camera import METAWORLD_WORKSPACE_HIGH, METAWORLD_WORKSPACE_LOW
 
+    require_offscreen_gl()  # the cloud is back-projected from rendered depth images
     cfg = OneStepMetaworldEnvConfig(task=TASK, obs_type="pointcloud_state", num_points=64, point_cloud_image_size=48)
     assert cfg.features["point_cloud"].shape == (64, 3)
     assert cfg.features_map["point_cloud"] == "observation.point_cloud"

@@ -117,7 +117,7 @@ def train_speed(args) -> dict:
 
     os.environ["LEROBOT_ONESTEP_FRAME_CACHE"] = args.cache
     flags = ["--policy.type=onestep_flow", "--policy.n_layers=4", "--policy.dim_model=128", "--policy.n_heads=4",
-             "--policy.n_obs_steps=1", "--policy.freq_warmup_steps=5", "--policy.optimizer_lr=2e-4"]  # fmt: skip
+             "--policy.n_obs_steps=1", "--policy.freq_warmup_steps=5"]  # fmt: skip
     run = Path(args.run_dir)
     start = time.perf_counter()
     train_policy(args.dataset, run, flags, steps=30, batch_size=32, log_freq=5, echo=False, num_workers=args.workers)

@@ -1,6 +1,6 @@
 """Benchmarks of the onestep_flow policy, each runnable as `python -m lerobot_onestep.bench.<name>`.
 
-* `objective_cost`: training-step time of the full objective (Algorithm 4) over plain flow matching.
+* `objective_cost`: training-step time of the default and the paper's objectives over plain flow matching.
 * `latency`: milliseconds per action chunk at 1, 2, 4 and 10 NFE against LeRobot's Diffusion Policy.
 * `diagnostics`: a short training run on a synthetic bimodal task, plotted like the paper's appendix
   figure "Training dynamics and convergence analysis".

@@ -10,9 +10,10 @@ every sample and is not in the state, so one observation has two valid chunks (w
 and plain regression averages); the HF_CYCLES-cycle ripple puts energy in the upper DCT bands (what
 DTFC and the high-band spectral error watch).
 
-Training is the lerobot-train step in process: `forward`, backward, gradient clipping, AdamW and
-the cosine schedule from the config's presets (the schedule auto-scaled to the run's length, as
-lerobot-train does), `policy.update()` after every step. DTFC's curriculum warms up over 20% of the
+Training is the lerobot-train step in process with the paper's objective (`objective="paper"`) at the
+paper's learning rate (5e-5, `PAPER_LR`): `forward`, backward, gradient clipping, AdamW and the paper's
+cosine schedule from the config's presets (the schedule auto-scaled to the run's length, as lerobot-train
+does), `policy.update()` after every step. DTFC's curriculum warms up over 20% of the
 steps, as in the paper. Every info dict is recorded; the figure shows raw (faint) and smoothed curves.
 
     python -m lerobot_onestep.bench.diagnostics --steps N --out docs/diagnostics.png [--json PATH]
@@ -31,7 +32,7 @@ import torch
 
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from ..configuration_onestep_flow import PAPER_OBJECTIVE
+from ..configuration_onestep_flow import GRAD_CLIP_NORM, PAPER_LR
 from ..modeling_onestep_flow import OneStepFlowPolicy
 from . import machine_info, make_config, param_count, vector_features, write_json
 
@@ -131,7 +132,7 @@ def run_diagnostics(
         json_path: where to write the summary, or None.
         batch_size: training batch size.
         model: config overrides of the model size (default `DIAGNOSTICS_MODEL`, 4 layers x 128 wide).
-        lr: peak learning rate; None keeps the config's preset (5e-5).
+        lr: peak learning rate; None: the paper's 5e-5 (`PAPER_LR`), whatever the model's size.
         seed: seed of the weights, the data and the noise.
         command: the command line shown in the figure title.
         verbose: print progress and the summary.
@@ -142,12 +143,10 @@ def run_diagnostics(
     """
     log = print if verbose else (lambda *a, **k: None)
     features = vector_features(STATE_DIM, ACTION_DIM)
-    overrides = {**DIAGNOSTICS_MODEL, **(model or {})}
-    if lr is not None:
-        overrides["optimizer_lr"] = lr
-    # The paper's objective and schedule (the figure is the paper's), whatever the config's defaults.
+    overrides = {**DIAGNOSTICS_MODEL, **(model or {}), "optimizer_lr": PAPER_LR if lr is None else lr}
+    # The paper's objective, schedule and learning rate (the figure is the paper's), whatever the config's defaults.
     config = make_config(
-        {**PAPER_OBJECTIVE, **overrides}, features, horizon=HORIZON, freq_warmup_steps=max(1, round(0.2 * steps))
+        overrides, features, objective="paper", horizon=HORIZON, freq_warmup_steps=max(1, round(0.2 * steps))
     )
     torch.manual_seed(seed)
     policy = OneStepFlowPolicy(config).train()
@@ -164,7 +163,7 @@ def run_diagnostics(
         loss, info = policy.forward(batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), config.optimizer_grad_clip_norm)
+        grad_norm = torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), GRAD_CLIP_NORM)
         optimizer.step()
         scheduler.step()
         policy.update()
@@ -189,7 +188,8 @@ def run_diagnostics(
             "params": param_count(policy.model),
             "batch_size": batch_size,
             "steps": steps,
-            "optimizer_lr": config.optimizer_lr,
+            "objective": config.objective,
+            "optimizer_lr": config.peak_lr,
             "freq_warmup_steps": config.freq_warmup_steps,
             "cfm_margin": config.cfm_margin,
             "residual_clamp": config.residual_clamp,
@@ -307,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="docs/diagnostics.png")
     parser.add_argument("--json", default=None, help="Write the summary as JSON here.")
     parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--lr", type=float, default=None, help="Peak learning rate (default: the config's 5e-5).")
+    parser.add_argument("--lr", type=float, default=None, help="Peak learning rate (default: the paper's 5e-5).")
     parser.add_argument("--n-layers", type=int, default=DIAGNOSTICS_MODEL["n_layers"])
     parser.add_argument("--dim-model", type=int, default=DIAGNOSTICS_MODEL["dim_model"])
     parser.add_argument("--n-heads", type=int, default=DIAGNOSTICS_MODEL["n_heads"])

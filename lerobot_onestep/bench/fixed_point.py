@@ -7,8 +7,8 @@ At the query of 1-NFE inference, ``(t_s, span) = (0, 1)``, the student's input i
 average over the data ``x1``: the one-step prediction is ``x0 + E_{x1}[v_target(x0, x1)]``. This
 module computes that average with an *exact* teacher (the closed-form marginal velocity of the OT
 path for Gaussian-mixture data, and its flow map by fine RK4 integration), for every target variant of
-`losses.rcaf_target`, for ManiFlow's and for MeanFlow's, and reports how often the prediction commits to a mode of
-the data rather than landing between modes (a blend) or past one. The exact flow map commits for every
+`losses.rcaf_target` and for ManiFlow's, and reports how often the prediction commits to a mode of the data
+rather than landing between modes (a blend) or past one. The exact flow map commits for every
 noise draw; anything else is a bias of the target itself, present however long one trains.
 """
 
@@ -125,10 +125,6 @@ TARGETS: tuple[tuple[str, str, dict], ...] = (
         "rcaf",
         {"anchor_ratio": 0.2, "anchor": "model", "form": "direct", "tail": "instantaneous", "recursive_steps": 9},
     ),
-    # MeanFlow's target taken with the exact average velocity as the network: one regression step from the
-    # flow map, which is its fixed point whichever instantaneous velocity enters the identity.
-    ("MeanFlow, data velocity x1 - x0", "meanflow", {"velocity": "data"}),
-    ("MeanFlow, model velocity v(x, t, 0)", "meanflow", {"velocity": "model"}),
 )
 
 
@@ -145,21 +141,12 @@ def fixed_point_prediction(
     """The converged one-step prediction ``x0 + E_{x1}[v_target]`` at (0, 1) for each noise draw.
 
     The average over ``x1`` uses `n_data` samples of the data per noise draw (the same for every draw).
-    `kind` is "rcaf" (`losses.rcaf_target` with `target_kwargs`: anchor_ratio, anchor, form, ...),
-    "maniflow" (`losses.maniflow_target`) or "meanflow" (`losses.meanflow_target` with `target_kwargs`:
-    velocity). The exact teacher of `data` is used unless one is given.
+    `kind` is "rcaf" (`losses.rcaf_target` with `target_kwargs`: anchor_ratio, anchor, form, ...) or
+    "maniflow" (`losses.maniflow_target`). The exact teacher of `data` is used unless one is given.
     """
     teacher = teacher or data.teacher()
     n_noise = x0.shape[0]
     x1 = data.sample(n_data, generator)
-    if kind == "meanflow":
-        # At t = 0 the input is x0 whatever x1, and MeanFlow's target is affine in x1 (x1 - x0 enters the
-        # identity and the jvp's tangent linearly) or free of it (the model velocity): its average over the
-        # data is exactly the target at the data's sample mean, one jvp per noise draw instead of n_data.
-        zeros = torch.zeros(n_noise, dtype=x0.dtype)
-        x1_mean = x1.mean(dim=0, keepdim=True).expand_as(x0)
-        _, v_target = losses.meanflow_target(teacher, x0, x1_mean, zeros, torch.ones_like(zeros), **target_kwargs)
-        return x0 + v_target
     # Every (noise, data) pair, noise-major: (n_noise * n_data, H, D).
     x0_rep = x0.repeat_interleave(n_data, dim=0)
     x1_rep = x1.repeat(n_noise, 1, 1)
@@ -171,7 +158,7 @@ def fixed_point_prediction(
     elif kind == "maniflow":
         _, v_target = losses.maniflow_target(teacher, x0_rep, x1_rep, zeros, ones)
     else:
-        raise ValueError(f"Unknown target kind {kind!r}; expected 'rcaf', 'maniflow' or 'meanflow'.")
+        raise ValueError(f"Unknown target kind {kind!r}; expected 'rcaf' or 'maniflow'.")
     return x0 + v_target.reshape(n_noise, n_data, *x0.shape[1:]).mean(dim=1)
 
 
@@ -250,7 +237,7 @@ def plot(result: dict, path: str | Path, n_noise: int = 60, seed: int = 0) -> No
     gen = torch.Generator().manual_seed(seed)
     x0 = torch.randn((n_noise, *data.means.shape[1:]), generator=gen, dtype=torch.float64)
     panels = [("exact flow map", None, {})] + [
-        t for t in TARGETS if "rho=0.2)" in t[0] or t[1] in ("maniflow", "meanflow")
+        t for t in TARGETS if "rho=0.2)" in t[0] or t[1] == "maniflow"
     ]
     fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.0), sharey=True)
     steps = torch.arange(data.means.shape[1])

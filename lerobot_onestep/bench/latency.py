@@ -263,7 +263,7 @@ def chunk_at_nfe(policy: OneStepFlowPolicy, observation: dict, nfe: int) -> Call
 
 def acting_and_idle(policy: OneStepFlowPolicy) -> tuple[str, str]:
     """The keys of `ditx_calls_per_chunk` for the model a chunk must call and the one it must not."""
-    return ("ema", "student") if policy.acts_with_ema() else ("student", "ema")
+    return ("ema", "student") if policy.config.use_ema_for_inference else ("student", "ema")
 
 
 def machine_on(device: torch.device) -> dict:
@@ -392,7 +392,7 @@ def run_latency(
         entry = {
             "model": {k: getattr(policy.config, k) for k in ("n_layers", "dim_model", "n_heads")},
             "params": param_count(policy.model),
-            "acting_model": "ema_model" if policy.acts_with_ema() else "model",
+            "acting_model": "ema_model" if policy.config.use_ema_for_inference else "model",
             "ditx_calls": {},
             "flops_per_chunk": {},
         }
@@ -601,7 +601,7 @@ def run_camera_latency(
             "image_features": list(onestep.config.image_features),
             "params": param_count(onestep.model),
             "image_encoder_params": param_count(encoder.image_encoders),
-            "acting_model": "ema_model" if onestep.acts_with_ema() else "model",
+            "acting_model": "ema_model" if onestep.config.use_ema_for_inference else "model",
             "ditx_calls": ditx_calls,
             "flops_per_chunk": {str(n): flops[str(n)] for n in CAMERA_NFES},
         },

@@ -1,18 +1,19 @@
-"""Training-step cost of the full objective (Algorithm 4) relative to plain flow matching.
+"""Training-step cost of each objective (`OneStepFlowConfig.objective`) relative to plain flow matching.
 
-Both variants share the network (same size, same initial weights), the batch and the optimizer
-settings; only the objective's switches differ. A training step is what lerobot-train does per batch:
-forward, backward, gradient clipping, AdamW step, `policy.update()` (the EMA teacher). The two
-variants alternate step by step (ABAB...) after warm-up, so background load hits both alike, and
-medians are reported.
+The objectives share the network (same size, same initial weights), the batch and the optimizer settings;
+only `objective` differs: "default", "paper" and the baseline "flow_matching" (plain flow matching over the
+whole batch). A training step is what lerobot-train does per batch: forward, backward, gradient clipping,
+AdamW step, `policy.update()` (the EMA teacher). The objectives alternate step by step (ABCABC...) after
+warm-up, so background load hits them alike, and medians are reported.
 
-Why the target is a ratio of 2: the full objective makes one batched student DiTX call over 1.75x the
-samples (75% flow part, doubled by DTFC's second timestep, + 25% consistency part), three teacher
-DiTX calls on the 25% consistency part under no_grad (about 0.25 of a student forward+backward over
-the full batch) and one teacher encoder pass; the optimizer and EMA costs are shared.
+Why the paper's target is a ratio of 2: its objective makes one batched student DiTX call over 1.75x the
+samples (75% flow part, doubled by DTFC's second timestep, + 25% consistency part), three teacher DiTX
+calls on the 25% consistency part under no_grad (about 0.25 of a student forward+backward over the full
+batch) and one teacher encoder pass; the optimizer and EMA costs are shared. The default has no target: its
+ten teacher calls on the consistency part (the 10-step Euler sampler it distills) and the energy score's 8
+draws per observation in the student's call make it dearer by design.
 
-    python -m lerobot_onestep.bench.objective_cost [--quick] [--image] [--profile] [--recipes meanflow,distill]
-        [--json PATH]
+    python -m lerobot_onestep.bench.objective_cost [--quick] [--image] [--profile] [--json PATH]
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import torch
 
 from lerobot.utils.constants import ACTION
 
-from ..configuration_onestep_flow import DEFAULT_OBJECTIVE, DISTILL_L1_OBJECTIVE, DISTILL_OBJECTIVE, PAPER_OBJECTIVE
+from ..configuration_onestep_flow import GRAD_CLIP_NORM
 from ..modeling_onestep_flow import OneStepFlowPolicy
 from . import (
     SizeSpec,
@@ -42,35 +43,14 @@ from . import (
     write_json,
 )
 
-PLAIN_FLOW = {"use_rcaf": False, "use_dtfc": False, "use_cfm": False}
-# "full": the paper's objective (Algorithm 4 with RCAF as written), whatever the config's defaults.
-FULL_OBJECTIVE = dict(PAPER_OBJECTIVE)
-# The distillation recipe with absolute error and a warm-up (`DISTILL_L1_OBJECTIVE`) plus the energy term
-# (`energy_weight`) against the teacher (2 draws) and against the demonstrated chunk (`energy_reference="data"`).
-ENERGY = {
-    **FULL_OBJECTIVE, **DISTILL_L1_OBJECTIVE, "energy_weight": 1.0, "energy_reference": "teacher", "energy_draws": 2
-}
-ENERGY_DATA = {**ENERGY, "energy_reference": "data"}
-# Other recipes timed beside the full objective and plain flow matching (`--recipes`): config overrides.
-RECIPES = {
-    # The full objective with MeanFlow's target: one jvp through the teacher instead of RCAF's 3 calls.
-    "meanflow": {**FULL_OBJECTIVE, "consistency_target": "meanflow"},
-    # The distillation recipe (`DISTILL_OBJECTIVE`): 1 + 9 instantaneous teacher calls on the consistency
-    # part (with absolute error, `consistency_loss=l1`, it costs the same).
-    "distill": {**FULL_OBJECTIVE, **DISTILL_OBJECTIVE},
-    # Against the teacher: the 2 draws per observation of the consistency part join the teacher's 10 calls
-    # and the student's one call.
-    "energy": ENERGY,
-    # Against the demonstrated chunk: the draws add student rows only.
-    "energy_data": ENERGY_DATA,
-    # The same with 8 draws (`energy_draws=8`): the config's default objective (`DEFAULT_OBJECTIVE`), four
-    # times the draws' rows.
-    "energy_data_d8": {**FULL_OBJECTIVE, **DEFAULT_OBJECTIVE},
-}
+# The objectives timed, each against BASELINE; TARGET_RATIO applies to TARGET_OBJECTIVE's ratio.
+OBJECTIVES_TIMED = ("default", "paper", "flow_matching")
+BASELINE = "flow_matching"
+TARGET_OBJECTIVE = "paper"
 TARGET_RATIO = 2.0
 STATE_DIM, ACTION_DIM, IMAGE_SHAPE = 39, 4, (3, 84, 84)
 DEFAULT_BATCH = 64
-# The paper-size model falls back to this batch when one step of the full objective at
+# The paper-size model falls back to this batch when one step of the paper's objective at
 # DEFAULT_BATCH takes longer than PAPER_STEP_BUDGET_S on this machine.
 PAPER_FALLBACK_BATCH = 16
 PAPER_STEP_BUDGET_S = 20.0
@@ -84,7 +64,7 @@ def training_step(policy: OneStepFlowPolicy, optimizer: torch.optim.Optimizer, b
     loss, _ = policy.forward(batch)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), policy.config.optimizer_grad_clip_norm)
+    torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), GRAD_CLIP_NORM)
     optimizer.step()
     policy.update()
     return time.perf_counter() - start
@@ -131,7 +111,7 @@ def phase_breakdown(policy: OneStepFlowPolicy, optimizer: torch.optim.Optimizer,
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         t2 = time.perf_counter()
-        torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), policy.config.optimizer_grad_clip_norm)
+        torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), GRAD_CLIP_NORM)
         optimizer.step()
         t3 = time.perf_counter()
         policy.update()
@@ -154,7 +134,7 @@ def step_flops(policy: OneStepFlowPolicy, batch: dict) -> int:
     """FLOPs (matmuls, convolutions, attention) of one forward + backward, counted by FlopCounterMode.
 
     Unlike wall time this does not depend on machine load; the optimizer and EMA update (elementwise,
-    the same for both variants) are not counted.
+    the same for every objective) are not counted.
     """
     from torch.utils.flop_counter import FlopCounterMode
 
@@ -192,34 +172,27 @@ def run_objective_cost(
     profile: bool = False,
     seed: int = 0,
     verbose: bool = True,
-    recipes: tuple[str, ...] = (),
 ) -> dict:
-    """Median ms per training step of the full objective and of plain flow matching, per model size.
+    """Median ms per training step of each objective in `OBJECTIVES_TIMED`, per model size.
 
     Args:
         sizes: model sizes ("cpu", "paper") or {label: config overrides}.
         batch_size: one batch size for every size, {label: batch size}, or None: 64, except that the
-            "paper" size drops to 16 when a warm-up step of the full objective at 64 takes >= 20 s.
-        steps: timed steps per variant (int or per label); None: 20 at CPU size, 5 at paper size.
-        warmup: untimed steps per variant before timing (int or per label); None: 3 / 1.
+            "paper" size drops to 16 when a warm-up step of the paper's objective at 64 takes >= 20 s.
+        steps: timed steps per objective (int or per label); None: 20 at CPU size, 5 at paper size.
+        warmup: untimed steps per objective before timing (int or per label); None: 3 / 1.
         image: add one 84x84 camera (and with it the ResNet-18 encoder) to the state-only inputs.
         json_path: where to write the result, or None.
-        profile: also return a torch.profiler table of one step of each variant.
+        profile: also return a torch.profiler table of one step of each objective.
         seed: seed of the (shared) initial weights and of the batch.
         verbose: print progress and the final table.
-        recipes: names from `RECIPES` timed as further variants in the same alternation (ABC...), each
-            reported as its own ms_per_step entry and in ratio_over_plain / flop_ratio_over_plain.
 
     Returns:
-        {"machine", "features", "sizes": {label: {"params", "batch_size", "batch_note", "ms_per_step":
-        {"full", "plain"}, "ms_samples", "ratio_full_over_plain", "target_met", "breakdown_ms", "flops_per_step",
-        "flop_ratio_full_over_plain", "ratio_over_plain", "flop_ratio_over_plain"}},
-        "target": "full/plain <= 2.0", "target_met"}.
+        {"machine", "features", "step", "sizes": {label: {"model", "params", "batch_size", "batch_note", "steps",
+        "warmup", "ms_per_step": {objective: ms}, "ms_samples", "ratio_over_flow_matching",
+        "flop_ratio_over_flow_matching", "target_met", "breakdown_ms", "flops_per_step"}},
+        "target": "paper/flow_matching <= 2.0", "target_met"}.
     """
-    unknown = [name for name in recipes if name not in RECIPES]
-    if unknown:
-        raise ValueError(f"Unknown recipes {unknown}; expected names from {sorted(RECIPES)}.")
-    variant_switches = {"full": FULL_OBJECTIVE, "plain": PLAIN_FLOW, **{name: RECIPES[name] for name in recipes}}
     features = vector_features(STATE_DIM, ACTION_DIM, image_shape=IMAGE_SHAPE if image else None)
     result = {
         "machine": machine_info(),
@@ -229,7 +202,7 @@ def run_objective_cost(
             "camera": f"{IMAGE_SHAPE[1]}x{IMAGE_SHAPE[2]}" if image else None,
         },
         "step": "forward + backward + clip_grad_norm + AdamW step + policy.update() (EMA)",
-        "target": f"full/plain <= {TARGET_RATIO}",
+        "target": f"{TARGET_OBJECTIVE}/{BASELINE} <= {TARGET_RATIO}",
         "sizes": {},
     }
     log = print if verbose else (lambda *a, **k: None)
@@ -241,43 +214,45 @@ def run_objective_cost(
         batch = _per_size(batch_size, label, {}, DEFAULT_BATCH)
 
         policies, optimizers = {}, {}
-        for variant, switches in variant_switches.items():
-            config = make_config(overrides, features, **switches)
-            torch.manual_seed(seed)  # identical initial weights for both variants
-            policies[variant] = OneStepFlowPolicy(config).train()
-            optimizers[variant] = config.get_optimizer_preset().build(policies[variant].get_optim_params())
-        config = policies["full"].config
-        n_params = param_count(policies["full"].model)
-        assert n_params == param_count(policies["plain"].model)
+        for objective in OBJECTIVES_TIMED:
+            config = make_config(overrides, features, objective=objective)
+            torch.manual_seed(seed)  # identical initial weights for every objective
+            policies[objective] = OneStepFlowPolicy(config).train()
+            optimizers[objective] = config.get_optimizer_preset().build(policies[objective].get_optim_params())
+        config = policies[BASELINE].config
+        n_params = param_count(policies[BASELINE].model)
+        assert {param_count(policy.model) for policy in policies.values()} == {n_params}
         log(
             f"[{label}] {config.n_layers} layers x {config.dim_model} wide x {config.n_heads} heads, "
             f"{n_params / 1e6:.2f}M params (student), batch {batch}, {n_warmup} warm-up + {n_steps} timed steps each"
         )
 
         data = synthetic_batch(config, features, batch, seed)
-        batch_note = f"{DEFAULT_BATCH}: one full step took < {PAPER_STEP_BUDGET_S:.0f} s" if auto_batch else "requested"
-        warm_times = {variant: [] for variant in policies}
+        batch_note = (
+            f"{DEFAULT_BATCH}: one {TARGET_OBJECTIVE} step took < {PAPER_STEP_BUDGET_S:.0f} s" if auto_batch else "requested"
+        )
+        warm_times = {objective: [] for objective in policies}
         for i in range(max(n_warmup, 1 if auto_batch else 0)):
-            for variant in policies:
-                warm_times[variant].append(training_step(policies[variant], optimizers[variant], data))
-            if auto_batch and i == 0 and warm_times["full"][-1] >= PAPER_STEP_BUDGET_S:
+            for objective in policies:
+                warm_times[objective].append(training_step(policies[objective], optimizers[objective], data))
+            if auto_batch and i == 0 and warm_times[TARGET_OBJECTIVE][-1] >= PAPER_STEP_BUDGET_S:
                 batch = PAPER_FALLBACK_BATCH
                 batch_note = (
-                    f"{PAPER_FALLBACK_BATCH} (CPU budget): one full step at batch {DEFAULT_BATCH} took "
-                    f"{warm_times['full'][-1]:.1f} s >= {PAPER_STEP_BUDGET_S:.0f} s"
+                    f"{PAPER_FALLBACK_BATCH} (CPU budget): one {TARGET_OBJECTIVE} step at batch {DEFAULT_BATCH} took "
+                    f"{warm_times[TARGET_OBJECTIVE][-1]:.1f} s >= {PAPER_STEP_BUDGET_S:.0f} s"
                 )
                 log(f"[{label}] {batch_note}")
                 data = synthetic_batch(config, features, batch, seed)
-        log(f"[{label}] warm-up s: " + ", ".join(f"{v} {[round(t, 3) for t in ts]}" for v, ts in warm_times.items()))
+        log(f"[{label}] warm-up s: " + ", ".join(f"{o} {[round(t, 3) for t in ts]}" for o, ts in warm_times.items()))
 
-        samples = {variant: [] for variant in policies}
+        samples = {objective: [] for objective in policies}
         for _ in range(n_steps):
-            for variant in policies:  # ABAB...
-                samples[variant].append(1e3 * training_step(policies[variant], optimizers[variant], data))
-        ms = {variant: median(values) for variant, values in samples.items()}
-        ratio = ms["full"] / ms["plain"]
-        breakdown = {variant: phase_breakdown(policies[variant], optimizers[variant], data) for variant in policies}
-        flops = {variant: step_flops(policies[variant], data) for variant in policies}
+            for objective in policies:  # ABCABC...
+                samples[objective].append(1e3 * training_step(policies[objective], optimizers[objective], data))
+        ms = {objective: median(values) for objective, values in samples.items()}
+        ratios = {objective: ms[objective] / ms[BASELINE] for objective in ms}
+        breakdown = {o: phase_breakdown(policies[o], optimizers[o], data) for o in policies}
+        flops = {objective: step_flops(policies[objective], data) for objective in policies}
         entry = {
             "model": {"n_layers": config.n_layers, "dim_model": config.dim_model, "n_heads": config.n_heads},
             "params": n_params,
@@ -286,21 +261,19 @@ def run_objective_cost(
             "steps": n_steps,
             "warmup": n_warmup,
             "ms_per_step": ms,
-            "ms_samples": {v: [round(x, 2) for x in xs] for v, xs in samples.items()},
-            "ratio_full_over_plain": ratio,
-            "target_met": ratio <= TARGET_RATIO,
+            "ms_samples": {o: [round(x, 2) for x in xs] for o, xs in samples.items()},
+            "ratio_over_flow_matching": ratios,
+            "flop_ratio_over_flow_matching": {objective: flops[objective] / flops[BASELINE] for objective in flops},
+            "target_met": ratios[TARGET_OBJECTIVE] <= TARGET_RATIO,
             "breakdown_ms": breakdown,
             "flops_per_step": flops,
-            "flop_ratio_full_over_plain": flops["full"] / flops["plain"],
-            "ratio_over_plain": {variant: ms[variant] / ms["plain"] for variant in ms},
-            "flop_ratio_over_plain": {variant: flops[variant] / flops["plain"] for variant in flops},
         }
         if profile:
-            entry["profile"] = {v: profile_step(policies[v], optimizers[v], data) for v in policies}
-            for variant, table in entry["profile"].items():
-                log(f"[{label}] profile of one {variant} step:\n{table}")
+            entry["profile"] = {o: profile_step(policies[o], optimizers[o], data) for o in policies}
+            for objective, table in entry["profile"].items():
+                log(f"[{label}] profile of one {objective} step:\n{table}")
         result["sizes"][label] = entry
-        log(f"[{label}] full {ms['full']:.1f} ms, plain {ms['plain']:.1f} ms, ratio {ratio:.3f}")
+        log(f"[{label}] " + ", ".join(f"{o} {ms[o]:.1f} ms ({ratios[o]:.3f}x)" for o in ms))
         del policies, optimizers, data
         gc.collect()
 
@@ -316,30 +289,23 @@ def format_table(result: Mapping) -> str:
     m = result["machine"]
     lines = [
         f"Training step = {result['step']}; {m['platform']}, torch {m['torch']}, {m['torch_threads']} threads",
-        f"{'size':<7}{'params':>10}{'batch':>7}{'full ms':>11}{'plain ms':>11}{'full/plain':>12}{'FLOP ratio':>12}"
-        f"  target <= {TARGET_RATIO}",
+        f"{'size':<7}{'params':>10}{'batch':>7}  {'objective':<15}{'ms':>10}{'x ' + BASELINE:>18}{'FLOP ratio':>12}",
     ]
     for label, e in result["sizes"].items():
-        lines.append(
-            f"{label:<7}{e['params'] / 1e6:>9.2f}M{e['batch_size']:>7}{e['ms_per_step']['full']:>11.1f}"
-            f"{e['ms_per_step']['plain']:>11.1f}{e['ratio_full_over_plain']:>12.3f}"
-            f"{e['flop_ratio_full_over_plain']:>12.3f}"
-            f"  {'met' if e['target_met'] else 'NOT met'}"
-        )
+        for i, objective in enumerate(e["ms_per_step"]):
+            size = f"{label:<7}{e['params'] / 1e6:>9.2f}M{e['batch_size']:>7}" if i == 0 else " " * 24
+            lines.append(
+                f"{size}  {objective:<15}{e['ms_per_step'][objective]:>10.1f}"
+                f"{e['ratio_over_flow_matching'][objective]:>18.3f}{e['flop_ratio_over_flow_matching'][objective]:>12.3f}"
+            )
         if e["batch_note"] != "requested":
             lines.append(f"{'':7}batch {e['batch_note']}")
-        for variant in e["ms_per_step"]:
-            if variant not in ("full", "plain"):
-                lines.append(
-                    f"{'':7}{variant}: {e['ms_per_step'][variant]:.1f} ms, {e['ratio_over_plain'][variant]:.3f} x plain, "
-                    f"FLOP ratio {e['flop_ratio_over_plain'][variant]:.3f}"
-                )
     lines.append("breakdown of one step (ms):")
     for label, e in result["sizes"].items():
-        for variant, b in e["breakdown_ms"].items():
+        for objective, b in e["breakdown_ms"].items():
             parts = ", ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}" for k, v in b.items())
-            lines.append(f"  {label}/{variant}: {parts}")
-    lines.append(f"target full/plain <= {TARGET_RATIO}: {'met' if result['target_met'] else 'NOT met'}")
+            lines.append(f"  {label}/{objective}: {parts}")
+    lines.append(f"target {result['target']}: {'met' if result['target_met'] else 'NOT met'}")
     return "\n".join(lines)
 
 
@@ -347,16 +313,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="CPU size only, 1 warm-up + 6 timed steps.")
     parser.add_argument("--image", action="store_true", help="Add one 84x84 camera to the inputs.")
-    parser.add_argument("--profile", action="store_true", help="Print a torch.profiler table of one step per variant.")
+    parser.add_argument("--profile", action="store_true", help="Print a torch.profiler table of one step per objective.")
     parser.add_argument("--sizes", nargs="+", default=None, choices=["cpu", "paper"])
     parser.add_argument("--batch-size", type=int, default=None)
     parser.add_argument("--steps", type=int, default=None)
     parser.add_argument("--warmup", type=int, default=None)
     parser.add_argument("--json", default=None, help="Write the result as JSON here.")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice).")
-    parser.add_argument(
-        "--recipes", default="", help=f"comma-separated further variants to time, from {sorted(RECIPES)}."
-    )
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -366,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     # The verdict is printed; a missed target is a finding to report, not a failed run.
     run_objective_cost(
         sizes=sizes, batch_size=args.batch_size, steps=steps, warmup=warmup, image=args.image, json_path=args.json,
-        profile=args.profile, recipes=tuple(name.strip() for name in args.recipes.split(",") if name.strip()),
+        profile=args.profile,
     )
     return 0
 

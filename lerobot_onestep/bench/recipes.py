@@ -1,14 +1,17 @@
-"""Mode commitment of 1-NFE recipes on synthetic bimodal action chunks, in one process, in minutes.
+"""Mode commitment of 1-NFE objectives on synthetic bimodal action chunks, in one process, in minutes.
 
-`python -m lerobot_onestep.bench.recipes [--steps 3000] [--recipes paper,flowmap,...] [--json PATH]`
+`python -m lerobot_onestep.bench.recipes [--steps 3000] [--recipes paper,default,...] [--json PATH]`
 
-Each recipe is a set of `OneStepFlowConfig` overrides. Every recipe trains the same small DiTX
-(2 layers x 64, batch 32, AdamW at 2e-4) with `OneStepFlowPolicy.forward` and the EMA update on the
-same synthetic data: a chunk that bends left or right with equal probability (the mode is independent
-of the observation), plus a small observation-dependent offset. At a few points of training it samples
-500 chunks at 1 NFE and at 10 NFE and counts the chunks within `COMMIT_RADIUS` (RMS) of one of the two
-mode chunks: the mode commitment. A chunk between the modes is a blend. This is the quick screen used
-before a recipe goes to `bench success`; it is not a success rate on a task.
+Each recipe is a set of `OneStepFlowConfig` overrides: one per value of `objective`. Every recipe trains the
+same small DiTX (2 layers x 64, batch 32) with `OneStepFlowPolicy.forward` and the EMA update on the same
+synthetic data: a chunk that bends left or right with equal probability (the mode is independent of the
+observation), plus a small observation-dependent offset. The screen has no learning-rate schedule: every
+recipe trains with AdamW at one constant `LEARNING_RATE`, so an objective's own schedule (the paper's cosine
+decay, the others' warm-up-stable-decay) and the config's learning-rate rule do not enter, and the recipes
+differ in their objective only. At a few points of training it samples 500 chunks at 1 NFE and at 10 NFE and
+counts the chunks within `COMMIT_RADIUS` (RMS) of one of the two mode chunks: the mode commitment. A chunk
+between the modes is a blend. This is the quick screen used before a recipe goes to `bench success`; it is
+not a success rate on a task.
 """
 
 from __future__ import annotations
@@ -22,36 +25,14 @@ import torch
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from ..configuration_onestep_flow import (
-    DISTILL_OBJECTIVE,
-    FLOWMAP_OBJECTIVE,
-    MEANFLOW_OBJECTIVE,
-    PAPER_LOSS_OBJECTIVE,
-    OneStepFlowConfig,
-)
+from ..configuration_onestep_flow import OBJECTIVES, OneStepFlowConfig
 from ..modeling_onestep_flow import OneStepFlowPolicy
 
-# The paper's objective (the quick screen has no learning-rate schedule), which every recipe below departs
-# from by the fields it names, so that each keeps its meaning whatever the config's defaults.
-PAPER = PAPER_LOSS_OBJECTIVE
-FLOWMAP = {**PAPER, **FLOWMAP_OBJECTIVE}
-# The flow-map recipe with an instantaneous tail: distill the flow part's own 10-step Euler sampler.
-DISTILL = {**PAPER, **DISTILL_OBJECTIVE}
-RECIPES: dict[str, dict] = {
-    "paper": PAPER,
-    "model_residual": {**PAPER, "rcaf_anchor": "model"},
-    "model_direct": {**PAPER, "rcaf_anchor": "model", "rcaf_form": "direct"},
-    "flowmap": FLOWMAP,
-    "flowmap_shared_noise_cfm": {**FLOWMAP, "cfm_negatives": "shared_noise"},
-    "distill": DISTILL,
-    # The distillation recipe regressed with absolute instead of squared error (`consistency_loss`).
-    "distill_l1": {**DISTILL, "consistency_loss": "l1"},
-    # MeanFlow's average-velocity identity, with the sample's x1 - x0 (MeanFlow, MP1) or the EMA teacher's
-    # v(x, t, 0) as the instantaneous velocity, and the flow-map recipe's query coverage.
-    "meanflow_data": {**MEANFLOW_OBJECTIVE, "meanflow_velocity": "data"},
-    "meanflow_model": MEANFLOW_OBJECTIVE,
-    "flow_matching": {"use_rcaf": False, "use_dtfc": False, "use_cfm": False},
-}
+# One recipe per objective, named after it: "default", "paper" (Algorithm 4 as written), "maniflow",
+# "flow_matching" (fm1 and fm10 in the commitment at 1 and 10 NFE).
+RECIPES: dict[str, dict] = {name: {"objective": name} for name in OBJECTIVES}
+LEARNING_RATE = 2e-4
+BATCH_SIZE = 32
 HORIZON, ACTION_DIM, STATE_DIM = 16, 2, 4
 COMMIT_RADIUS = 0.15
 # The two mode chunks: a forward ramp with a lateral arc of +-0.7 (normalised units).
@@ -89,10 +70,10 @@ def run_recipe(overrides: dict, steps: int, n_points: int = 4, seed: int = 0) ->
         **overrides,
     )
     policy = OneStepFlowPolicy(cfg)
-    optimizer = torch.optim.AdamW(policy.model.parameters(), 2e-4)
+    optimizer = torch.optim.AdamW(policy.model.parameters(), LEARNING_RATE)
     curve = []
     for i in range(steps):
-        obs, actions = synthetic_batch(32)
+        obs, actions = synthetic_batch(BATCH_SIZE)
         loss, info = policy.forward({"observation.state": obs, "action": actions})
         optimizer.zero_grad()
         loss.backward()
@@ -106,7 +87,7 @@ def run_recipe(overrides: dict, steps: int, n_points: int = 4, seed: int = 0) ->
                 ten = policy.sample_chunk({"observation.state": obs}, num_steps=10)
             policy.train()
             point = {"step": i + 1, "commitment_1nfe": mode_commitment(one, obs), "commitment_10nfe": mode_commitment(ten, obs)}
-            point.update({k: v for k, v in info.items() if k.startswith(("cfm_", "rcaf_", "meanflow_", "loss_"))})
+            point.update({k: v for k, v in info.items() if k.startswith(("cfm_", "rcaf_", "loss_"))})
             curve.append(point)
             print(point, flush=True)
     return curve
