@@ -12,6 +12,7 @@ nav:
   - Method: method.md
   - Configuration: configuration.md
   - Benchmarks: benchmarks.md
+  - Experiments: experiments.md
   - SO-101: so101.md
   - Reliability: reliability.md
 
