@@ -212,10 +212,10 @@ class OneStepFlowConfig(PreTrainedConfig):
         cfm_margin: m, the margin of the CFM hinge max(0, m - L_neg). Paper: 0.4.
         cfm_weight: lambda_CFM, the weight of the hinge. Paper: 0.1.
         optimizer_lr: AdamW's peak learning rate (betas (0.95, 0.999), eps 1e-8, gradient clipping at norm 10).
-            None, the default, picks it from the model's size: 5e-4 for a DiTX up to 256 wide (the benchmark's
-            128-wide bench size and the 256-wide CPU preset: every figure on docs/benchmarks.md trained at it),
-            5e-5 above (the paper's, for its 768-wide DiTX). The benchmark tried 2e-4 to 1e-3 at bench size;
-            docs/experiments.md has the record.
+            None, the default, picks it from the model's size: 5e-4 for a DiTX up to 256 wide, 5e-5 above (the
+            paper's, for its 768-wide DiTX). Every success figure on docs/benchmarks.md trained at 5e-4 at the
+            benchmark's 128-wide bench size, where 2e-4 to 1e-3 were tried (docs/experiments.md); the 256-wide
+            CPU preset shares the rule without its own sweep.
         optimizer_weight_decay: AdamW weight decay.
         scheduler_warmup_steps: Linear learning-rate warm-up steps, at most 5% of the run. The warm-up-stable-
             decay schedule ("default", "maniflow", "flow_matching") then holds the peak and decays with a

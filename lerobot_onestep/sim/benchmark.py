@@ -149,7 +149,7 @@ def run_demo(
     eval_threads: int = 1,
     retrain: bool = False,
 ) -> dict[str, Any]:
-    """Demonstrations -> lerobot-train onestep_flow at CPU size -> evaluation at each NFE -> report.
+    """Demonstrations -> lerobot-train onestep_flow at the benchmark's bench size -> evaluation at each NFE -> report.
 
     Writes `out`/data/<task> (the LeRobotDataset), `out`/train/onestep_flow (the lerobot-train run and
     its .log), and `out`/results.json, results.md, success.png. Returns the results dict. Evaluation
