@@ -5,11 +5,15 @@ self-attention over the chunk, cross-attention to the observation tokens, and an
 t and the span dt modulate every sub-layer through adaLN-Zero (a shift, a scale and a gate per
 sub-layer, all initialised to zero so each block starts as the identity). The output head is
 zero-initialised too, so an untrained DiTX predicts zero velocity.
+
+The modulation is a function of (t, dt) and the weights only (`DiTX.modulation`), so a caller that queries
+one (t, dt) many times, as 1-NFE acting does at (0, 1), can compute it once and pass it to `forward`.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -63,6 +67,15 @@ def modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
     return x * (1 + scale[:, None, :]) + shift[:, None, :]
 
 
+class DiTXModulation(NamedTuple):
+    """Everything DiTX derives from (t, dt) alone: each block's adaLN-Zero vectors (shift, scale, gate for
+    self-attention, cross-attention and MLP: nine tensors) and the output layer's (shift, scale), each
+    (B, dim_model)."""
+
+    blocks: tuple[tuple[Tensor, ...], ...]
+    out: tuple[Tensor, Tensor]
+
+
 class DiTXBlock(nn.Module):
     """One DiTX block: adaLN-Zero-modulated self-attention, cross-attention and MLP."""
 
@@ -82,10 +95,12 @@ class DiTXBlock(nn.Module):
         nn.init.zeros_(self.adaln[-1].weight)
         nn.init.zeros_(self.adaln[-1].bias)
 
-    def forward(self, x: Tensor, cond: Tensor, time: Tensor) -> Tensor:
-        (shift_sa, scale_sa, gate_sa, shift_ca, scale_ca, gate_ca, shift_mlp, scale_mlp, gate_mlp) = self.adaln(
-            time
-        ).chunk(9, dim=-1)
+    def modulation(self, time: Tensor) -> tuple[Tensor, ...]:
+        """The block's nine adaLN-Zero vectors, each (B, dim), from the time embedding (B, dim)."""
+        return self.adaln(time).chunk(9, dim=-1)
+
+    def forward(self, x: Tensor, cond: Tensor, modulation: tuple[Tensor, ...]) -> Tensor:
+        (shift_sa, scale_sa, gate_sa, shift_ca, scale_ca, gate_ca, shift_mlp, scale_mlp, gate_mlp) = modulation
         h = modulate(self.norm_sa(x), shift_sa, scale_sa)
         x = x + gate_sa[:, None, :] * self.self_attn(h, h)
         h = modulate(self.norm_ca(x), shift_ca, scale_ca)
@@ -106,6 +121,8 @@ class DiTX(nn.Module):
 
     `forward(x, t, dt, cond)` takes x (B, H, D), t and dt (B,) and observation tokens cond
     (B, L, dim_model), and returns the velocity (B, H, D). dt = 0 is the instantaneous velocity.
+    `forward(..., modulation=m)` uses m = `modulation(t, dt)` computed earlier instead of computing it: the
+    same tensors through the same code, so the velocity is bitwise the one `forward(x, t, dt, cond)` returns.
     """
 
     def __init__(
@@ -137,7 +154,22 @@ class DiTX(nn.Module):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
 
-    def forward(self, x: Tensor, t: Tensor, dt: Tensor, cond: Tensor) -> Tensor:
+    def conditioning_modules(self) -> tuple[nn.Module, ...]:
+        """The sub-modules `modulation` reads: a modulation computed earlier holds while their weights do."""
+        return (self.t_embed, self.dt_embed, *(block.adaln for block in self.blocks), self.adaln_out)
+
+    def modulation(self, t: Tensor, dt: Tensor) -> DiTXModulation:
+        """The adaLN-Zero conditioning of every layer for flow times t and spans dt (B,): the time embedding
+        e = MLP(sin(t)) + MLP(sin(dt)), then each block's and the output layer's Linear(SiLU(e))."""
+        time = self.t_embed(t) + self.dt_embed(dt)
+        return DiTXModulation(
+            blocks=tuple(block.modulation(time) for block in self.blocks),
+            out=self.adaln_out(time).chunk(2, dim=-1),
+        )
+
+    def forward(
+        self, x: Tensor, t: Tensor, dt: Tensor, cond: Tensor, modulation: DiTXModulation | None = None
+    ) -> Tensor:
         if x.ndim != 3 or x.shape[1:] != (self.horizon, self.action_dim):
             raise ValueError(
                 f"DiTX expects an action chunk of shape (B, {self.horizon}, {self.action_dim}); got {tuple(x.shape)}."
@@ -147,9 +179,15 @@ class DiTX(nn.Module):
             raise ValueError(f"DiTX expects t and dt of shape ({b},); got {tuple(t.shape)} and {tuple(dt.shape)}.")
         if cond.ndim != 3 or cond.shape[0] != b:
             raise ValueError(f"DiTX expects observation tokens of shape ({b}, L, dim); got {tuple(cond.shape)}.")
-        time = self.t_embed(t) + self.dt_embed(dt)
+        if modulation is None:
+            modulation = self.modulation(t, dt)
+        elif len(modulation.blocks) != len(self.blocks) or modulation.out[0].shape[0] != b:
+            raise ValueError(
+                f"DiTX got a modulation for {len(modulation.blocks)} blocks and batch {modulation.out[0].shape[0]}; "
+                f"expected {len(self.blocks)} blocks and batch {b}."
+            )
         h = self.action_in(x) + self.action_pos
-        for block in self.blocks:
-            h = block(h, cond, time)
-        shift, scale = self.adaln_out(time).chunk(2, dim=-1)
+        for block, block_modulation in zip(self.blocks, modulation.blocks):
+            h = block(h, cond, block_modulation)
+        shift, scale = modulation.out
         return self.head(modulate(self.norm_out(h), shift, scale))

@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import logging
 from collections import deque
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -19,7 +20,7 @@ from lerobot.utils.constants import ACTION
 from . import losses
 from .checkpoint import check_before_load, earlier_checkpoint_hint
 from .configuration_onestep_flow import OneStepFlowConfig, flow_part_size
-from .ditx import DiTX
+from .ditx import DiTX, DiTXModulation
 from .encoders import ObservationEncoder
 from .errors import CheckpointError, OneStepFlowConfigError
 from .pointcloud import OBS_POINT_CLOUD
@@ -85,8 +86,20 @@ class OneStepFlowModel(nn.Module):
         """Conditioning tokens of an observation window; images are centre-cropped unless `cropped`."""
         return self.encoder(observation, cropped=cropped)
 
-    def velocity(self, x: Tensor, t: Tensor, dt: Tensor, cond: Tensor) -> Tensor:
-        return self.ditx(x, t, dt, cond)
+    def velocity(
+        self, x: Tensor, t: Tensor, dt: Tensor, cond: Tensor, modulation: DiTXModulation | None = None
+    ) -> Tensor:
+        return self.ditx(x, t, dt, cond, modulation=modulation)
+
+
+class ModulationCache(NamedTuple):
+    """One entry of `OneStepFlowPolicy._constant_modulation`: the modulation and what it was computed from."""
+
+    key: tuple
+    params: tuple[nn.Parameter, ...]
+    versions: tuple[tuple[int, int], ...]  # (_version, data_ptr) of each of `params`
+    storages: tuple[Tensor, ...]  # their data then, held so that a replaced tensor's address is not reused
+    modulation: DiTXModulation
 
 
 class OneStepFlowPolicy(PreTrainedPolicy):
@@ -120,6 +133,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         self._dataset_stats = kwargs.get("dataset_stats")
         object.__setattr__(self, "_frozen_teacher", None)
         object.__setattr__(self, "_frozen_teacher_path", None)  # the checkpoint directory it was read from
+        self._modulation_cache: ModulationCache | None = None  # 1-NFE acting's conditioning; see _constant_modulation
         self.reset()
 
     @classmethod
@@ -284,7 +298,9 @@ class OneStepFlowPolicy(PreTrainedPolicy):
 
     # ========= input checking =========
 
-    def _observation_window(self, batch: dict[str, Tensor], reject_unknown: bool = False) -> dict[str, Tensor]:
+    def _observation_window(
+        self, batch: dict[str, Tensor], reject_unknown: bool = False, check_finite: bool = True
+    ) -> dict[str, Tensor]:
         """Pick the policy's inputs out of `batch` and give each a time axis of n_obs_steps.
 
         Accepts a window (B, n_obs_steps, *shape) or a single frame (B, *shape), which is repeated
@@ -294,7 +310,8 @@ class OneStepFlowPolicy(PreTrainedPolicy):
         (a point cloud with another number of points included), inputs of different batch sizes and
         non-finite values raise a ValueError naming the key; with `reject_unknown`, so does an
         `observation.*` key the policy was not trained on (at inference that is a robot or env that
-        differs from the training data).
+        differs from the training data). `check_finite=False` skips the NaN/inf check, for inputs checked
+        already; the check costs one host sync for all inputs together.
         """
         if reject_unknown:
             unknown = [
@@ -307,7 +324,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                     f"(configured inputs: {self.model.encoder.input_keys}). Remove them or rename them "
                     "to the training keys (e.g. with --rename_map)."
                 )
-        window = {}
+        window, given = {}, {}
         n_obs = self.config.n_obs_steps
         for key in self.model.encoder.input_keys:
             if key not in batch or batch[key] is None:
@@ -321,6 +338,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             shape = tuple(self.config.input_features[key].shape)
             if key == OBS_POINT_CLOUD and tuple(value.shape) == shape:
                 value = value.unsqueeze(0)
+            given[key] = value  # a single frame is checked before it is repeated over the window
             if value.ndim == len(shape) + 1 and tuple(value.shape[1:]) == shape:
                 value = value.unsqueeze(1).expand(-1, n_obs, *shape)
             elif not (value.ndim == len(shape) + 2 and tuple(value.shape[1:]) == (n_obs, *shape)):
@@ -328,13 +346,17 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                     f"Input feature '{key}' has shape {tuple(value.shape)}; expected (B, {n_obs}, "
                     f"{', '.join(map(str, shape))}) or (B, {', '.join(map(str, shape))})."
                 )
-            # A data-dependent check would split a compiled predict_action_chunk into several graphs;
-            # under torch.compile, select_action has already checked the frame and checks the output.
-            if not torch.compiler.is_compiling() and not torch.isfinite(value).all():
-                where = nonfinite_frames({**batch, key: value}, key, 1 - n_obs)
-                fix = " Fix or drop those frames in the dataset." if where else ""
-                raise ValueError(f"Input feature '{key}' contains NaN or inf values{where}.{fix}")
             window[key] = value
+        # A data-dependent check would split a compiled predict_action_chunk into several graphs;
+        # under torch.compile, select_action has already checked the frame and checks the output.
+        if check_finite and not torch.compiler.is_compiling():
+            finite = torch.stack([torch.isfinite(value).all() for value in given.values()])
+            if not finite.all():  # the one host sync; the loop below only runs to name the input
+                for key, ok in zip(given, finite.tolist(), strict=True):
+                    if not ok:
+                        where = nonfinite_frames({**batch, key: window[key]}, key, 1 - n_obs)
+                        fix = " Fix or drop those frames in the dataset." if where else ""
+                        raise ValueError(f"Input feature '{key}' contains NaN or inf values{where}.{fix}")
         batch_sizes = {key: value.shape[0] for key, value in window.items()}
         if len(set(batch_sizes.values())) > 1:
             raise ValueError(f"onestep_flow's input features have different batch sizes: {batch_sizes}.")
@@ -342,8 +364,63 @@ class OneStepFlowPolicy(PreTrainedPolicy):
 
     # ========= inference =========
 
+    # Whether 1-NFE acting reuses its conditioning (`_constant_modulation`). A class-wide switch for the latency
+    # benchmark, which times the chunk both ways; the actions are the same bit for bit either way.
+    use_inference_cache: bool = True
+
     def _acting_model(self) -> OneStepFlowModel:
         return self.ema_model if self.config.use_ema_for_inference else self.model
+
+    def _caches_modulation(self, ditx: DiTX) -> bool:
+        """Whether this call may reuse a cached modulation: eval mode, no autograd, eager, switch on."""
+        if torch.compiler.is_compiling():  # a compiled chunk traces the full path once and reuses the graph
+            return False
+        return self.use_inference_cache and not torch.is_grad_enabled() and not (self.training or ditx.training)
+
+    def clear_inference_cache(self) -> None:
+        """Drop the cached 1-NFE conditioning. Only needed after writing weights through `param.data`."""
+        self._modulation_cache = None
+
+    def _constant_modulation(self, ditx: DiTX, t: Tensor, dt: Tensor, query: tuple[float, float]) -> DiTXModulation:
+        """`ditx.modulation(t, dt)` for t, dt filled with the values `query`, computed once per weight version.
+
+        1-NFE acting only ever queries (t, dt) = (0, 1) ((0, 0) for a model trained without spans), so the time
+        embedding and every block's adaLN-Zero shift, scale and gate (and the output layer's) are constants of
+        the weights. One entry is kept; it is reused only when all of these are as when it was computed:
+        - the DiTX module (the entry holds it, so its id cannot be reused), `query`, and t's batch size, dtype
+          and device;
+        - the numerics its matmuls ran under: autocast on that device (enabled, dtype) and the float32 matmul
+          precision;
+        - each parameter of `ditx.conditioning_modules()`: the same Parameter object, the same `_version`
+          (PyTorch bumps it on every in-place write through the parameter or a view of it: optimizer steps,
+          `update()`'s EMA lerp, `load_state_dict`'s copy, `_copy_weights`) and the same data pointer (a
+          replaced tensor, as `.to()`, `.half()` or `load_state_dict(assign=True)` leave, has another address:
+          the entry holds the old data, so the address cannot be reused).
+        So no hook in `update`, `train`, `load_state_dict` or `_apply` is needed: a weight change PyTorch records
+        misses the entry, which is then recomputed from this call's t and dt through the same code as the
+        uncached path, so the actions are bitwise equal either way. `from_pretrained` builds a new policy. The
+        one write the key cannot see is through `param.data` (hidden from the version counter by design): call
+        `clear_inference_cache()` after one.
+        """
+        params = tuple(p for module in ditx.conditioning_modules() for p in module.parameters())
+        device = t.device.type
+        key = (
+            ditx, query, tuple(t.shape), t.dtype, t.device,
+            torch.is_autocast_enabled(device), torch.get_autocast_dtype(device), torch.get_float32_matmul_precision(),
+        )
+        versions = tuple((p._version, p.data_ptr()) for p in params)
+        entry = self._modulation_cache
+        if (
+            entry is not None
+            and entry.key == key
+            and entry.versions == versions
+            and all(mine is theirs for mine, theirs in zip(entry.params, params, strict=True))
+        ):
+            return entry.modulation
+        modulation = ditx.modulation(t, dt)
+        storages = tuple(p.detach() for p in params)
+        self._modulation_cache = ModulationCache(key, params, versions, storages, modulation)
+        return modulation
 
     def sample_chunk(self, window: dict[str, Tensor], noise: Tensor | None = None, num_steps: int | None = None) -> Tensor:
         """Generate a full action chunk (B, horizon, action_dim) by Euler integration from noise.
@@ -371,21 +448,30 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                 raise ValueError(f"noise has shape {tuple(noise.shape)}; expected {shape}.")
             x = noise.to(device=cond.device, dtype=cond.dtype)
         step = 1.0 / num_steps
-        dt = torch.full((b,), step if self.config.uses_consistency else 0.0, device=cond.device)
+        span = step if self.config.uses_consistency else 0.0
+        dt = torch.full((b,), span, device=cond.device)
+        # At NFE 1 the one query is (0, span): its conditioning is a constant of the weights. N > 1 steps and
+        # training compute it every call.
+        cached = num_steps == 1 and self._caches_modulation(model.ditx)
         path = [x]
         for i in range(num_steps):
             t = torch.full((b,), i * step, device=cond.device)
-            x = x + step * model.velocity(x, t, dt, cond)
+            modulation = self._constant_modulation(model.ditx, t, dt, (i * step, span)) if cached else None
+            x = x + step * model.velocity(x, t, dt, cond, modulation=modulation)
             path.append(x)
         return path
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+    def predict_action_chunk(
+        self, batch: dict[str, Tensor], noise: Tensor | None = None, check_finite: bool = True
+    ) -> Tensor:
         """The next `n_action_steps` actions (B, n_action_steps, action_dim), normalised.
 
         `batch` holds a window of observations (B, n_obs_steps, ...) or a single frame (B, ...).
+        `check_finite=False` skips the observations' NaN/inf check (a host sync), for a caller that made it:
+        `select_action` checks every frame as it enters the queues.
         """
-        chunk = self.sample_chunk(self._observation_window(batch), noise=noise)
+        chunk = self.sample_chunk(self._observation_window(batch, check_finite=check_finite), noise=noise)
         return chunk[:, : self.config.n_action_steps]
 
     @torch.no_grad()
@@ -408,7 +494,7 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             queue.append(latest)
         if len(self._action_queue) == 0:
             window = {key: torch.stack(list(queue), dim=1) for key, queue in self._obs_queues.items()}
-            chunk = self.predict_action_chunk(window, noise=noise)
+            chunk = self.predict_action_chunk(window, noise=noise, check_finite=False)
             if not torch.isfinite(chunk).all():
                 chunk = self._handle_nonfinite(chunk)
             self._action_queue.extend(chunk.transpose(0, 1))

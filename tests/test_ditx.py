@@ -100,3 +100,27 @@ def test_sinusoidal_embedding_distinguishes_small_time_steps():
     e = sinusoidal_embedding(torch.tensor([0.0, 0.001, 1.0]), 128)
     assert e.shape == (3, 128)
     assert (e[0] - e[1]).abs().max() > 1e-2
+
+
+def test_a_precomputed_modulation_gives_the_same_velocity_bit_for_bit():
+    model = randomise(make()).eval()
+    x, t, dt, cond = inputs()
+    modulation = model.modulation(t, dt)
+    assert len(modulation.blocks) == 2 and all(len(m) == 9 for m in modulation.blocks) and len(modulation.out) == 2
+    assert torch.equal(model(x, t, dt, cond, modulation=modulation), model(x, t, dt, cond))
+    with pytest.raises(ValueError, match="modulation for 2 blocks and batch 2"):
+        model(x, t, dt, cond, modulation=model.modulation(t[:2], dt[:2]))
+
+
+def test_conditioning_modules_hold_every_parameter_the_modulation_reads():
+    model = randomise(make())
+    x, t, dt, cond = inputs()
+    read = {id(p) for m in model.conditioning_modules() for p in m.parameters()}
+    before = model.modulation(t, dt)
+    with torch.no_grad():
+        for p in model.parameters():
+            if id(p) not in read:
+                p.add_(1.0)
+    after = model.modulation(t, dt)
+    for a, b in zip((*before.blocks, before.out), (*after.blocks, after.out), strict=True):
+        assert all(torch.equal(u, v) for u, v in zip(a, b, strict=True))

@@ -14,7 +14,9 @@ the chunks under bfloat16 autocast and `--compile` times `torch.compile(policy.p
 `lerobot-rollout --use_torch_compile=true` installs it (FLOPs and DiTX calls are counted eagerly).
 
 The onestep_flow latency includes the observation encoder, which runs once per chunk whatever the
-NFE: NFE 1 costs encoder + 1 DiTX call, NFE 10 encoder + 10 calls.
+NFE: NFE 1 costs encoder + 1 DiTX call, NFE 10 encoder + 10 calls. At NFE 1 the policy reuses DiTX's
+(t, dt) conditioning across chunks (`OneStepFlowPolicy.use_inference_cache`); the ratio size's NFE 1 is
+also timed with that cache off, in the same round-robin (`1_uncached`).
 
 FLOPs per chunk come from `torch.utils.flop_counter.FlopCounterMode` (matmuls, convolutions and
 attention); `roofline_fraction` is the CPU-size NFE-1 chunk's achieved FLOP/s over the FLOP/s this
@@ -261,6 +263,19 @@ def chunk_at_nfe(policy: OneStepFlowPolicy, observation: dict, nfe: int) -> Call
     return run
 
 
+def without_inference_cache(policy: OneStepFlowPolicy, fn: Callable[[], torch.Tensor]) -> Callable[[], torch.Tensor]:
+    """`fn` with `policy`'s 1-NFE conditioning cache switched off while it runs."""
+
+    def run() -> torch.Tensor:
+        policy.use_inference_cache = False
+        try:
+            return fn()
+        finally:
+            del policy.use_inference_cache  # back to the class default
+
+    return run
+
+
 def acting_and_idle(policy: OneStepFlowPolicy) -> tuple[str, str]:
     """The keys of `ditx_calls_per_chunk` for the model a chunk must call and the one it must not."""
     return ("ema", "student") if policy.config.use_ema_for_inference else ("student", "ema")
@@ -465,12 +480,18 @@ def run_latency(
         for policy in (*diffusion.values(), act):
             policy.predict_action_chunk = torch.compile(policy.predict_action_chunk)
     fns = {f"{ratio_label}/{n}": chunk_at_nfe(policies[ratio_label], observation, n) for n in nfes}
+    if 1 in nfes:
+        fns[f"{ratio_label}/1_uncached"] = without_inference_cache(
+            policies[ratio_label], chunk_at_nfe(policies[ratio_label], observation, 1)
+        )
     fns.update({name: diffusion_chunk(p) for name, p in diffusion.items()})
     fns["act"] = act_chunk
     fns = {name: on_device(fn, device, precision) for name, fn in fns.items()}
     warm, timed = plan["cpu"]
     measured = round_robin_ms(fns, warm, timed)
     timings[ratio_label] = {str(n): measured[f"{ratio_label}/{n}"] for n in nfes}
+    if 1 in nfes:
+        timings[ratio_label]["1_uncached"] = measured[f"{ratio_label}/1_uncached"]
     result["diffusion"] = {
         **{name: measured[name] for name in DIFFUSION_VARIANTS},
         "params": diffusion_params,
@@ -673,6 +694,8 @@ def format_table(result: Mapping, nfes: tuple[int, ...] = NFES) -> str:
         gflop = "".join(f"{e['flops_per_chunk'][str(n)] / 1e9:>10.3f}" for n in nfes)
         lines.append(f"{'onestep_flow/' + label:<24}{e['params'] / 1e6:>9.2f}M{ms}")
         lines.append(f"{'  GFLOP per chunk':<34}{gflop}")
+        if "1_uncached" in e:
+            lines.append(f"{'  NFE 1, cache off':<34}{e['1_uncached']:>10.2f}")
     d = result["diffusion"]
     lines.append(
         f"{'diffusion ' + str(tuple(d['down_dims'])):<24}{d['params'] / 1e6:>9.2f}M  DDPM-100 {d['ddpm100']:.2f} ms, "
