@@ -64,8 +64,9 @@ def test_defaults_are_the_papers_outside_the_objective():
 
 def test_config_is_lerobot_sized():
     # LeRobot's largest policy configs declare 37-39 fields; ours at most 45, each documented in Args:.
-    own = [f.name for f in dataclasses.fields(OneStepFlowConfig) if f.name not in BASE_FIELDS or f.name == "push_to_hub"]
+    own = list(OneStepFlowConfig.__annotations__)  # every field the class declares, redeclared base fields too
     assert len(own) <= 45, own
+    assert set(own) >= {f.name for f in dataclasses.fields(OneStepFlowConfig)} - BASE_FIELDS
     doc = OneStepFlowConfig.__doc__
     undocumented = [name for name in own if f"        {name}:" not in doc and name != "push_to_hub"]
     assert not undocumented, undocumented
