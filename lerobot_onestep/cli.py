@@ -3,6 +3,7 @@
     lerobot-onestep demo [--out outputs/demo] [--steps N] [--episodes-train N] [--episodes-eval N] [--fast]
     lerobot-onestep bench success --tasks push-v3 --steps 3000 --eval-at 1000,3000 --methods onestep_flow,act
     lerobot-onestep bench latency [--quick] --json PATH
+    lerobot-onestep bench gpu --json PATH [--tiny] [--out DIR]
     lerobot-onestep bench figures --bench DIR [DIR ...] --out DIR
 """
 
@@ -65,7 +66,7 @@ def _add_bench_parser(subparsers) -> None:
 
     bench = subparsers.add_parser(
         "bench",
-        help="benchmarks: success (Meta-World, SO-101, point mass), figures (point-mass pictures) or latency",
+        help="benchmarks: success (Meta-World, SO-101, point mass), figures (point-mass pictures), latency or gpu",
     )
     kinds = bench.add_subparsers(dest="bench", required=True)
 
@@ -118,6 +119,23 @@ def _add_bench_parser(subparsers) -> None:
     lat = kinds.add_parser("latency", help="per-chunk inference latency of onestep_flow and baselines")
     lat.add_argument("--quick", action="store_true", help="fewer repetitions and sizes")
     lat.add_argument("--json", required=True, help="where to write the results JSON")
+
+    gpu = kinds.add_parser(
+        "gpu",
+        help="the first GPU run: paper-size chunk latency (fp32, bf16, compiled) and 3,000 steps on push-v3",
+        description="On one CUDA GPU, in under 8 minutes: onestep_flow's paper-size chunk at NFE 1 and 10 (inference "
+        "cache on and off, float32 and bf16 autocast, torch.compile) beside ACT and diffusion at matched sizes, "
+        "then onestep_flow at bench size trained on push-v3 for 3,000 steps and evaluated at 1,000 and 3,000; one "
+        "JSON. Refuses to run without CUDA unless --tiny.",
+    )
+    gpu.add_argument("--json", required=True, help="where to write the results JSON")
+    gpu.add_argument(
+        "--out", default="outputs/bench_gpu", metavar="DIR",
+        help="the training run's folder (default outputs/bench_gpu)",
+    )
+    gpu.add_argument(
+        "--tiny", action="store_true", help="a CPU smoke run: tiny model, few repetitions, a 4-step training run"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -231,6 +249,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"Wrote rollouts.png, flows.png and spectrum.png in {args.out}; high-band energy / expert's:")
         for method, ratio in summary["high_band_ratio"].items():
             print(f"  {method}: {ratio:.2f}")
+        return 0
+
+    if args.bench == "gpu":
+        from .bench.gpu import require_cuda, run_gpu_bench
+
+        if not args.tiny:
+            try:
+                require_cuda()
+            except ValueError as err:
+                parser.error(str(err))
+        run_gpu_bench(args.json, out=args.out, tiny=args.tiny)
         return 0
 
     # bench latency: written and maintained in lerobot_onestep.bench.latency.

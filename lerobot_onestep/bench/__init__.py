@@ -2,6 +2,8 @@
 
 * `objective_cost`: training-step time of the default and the paper's objectives over plain flow matching.
 * `latency`: milliseconds per action chunk at 1, 2, 4 and 10 NFE against LeRobot's Diffusion Policy.
+* `gpu`: the first GPU run in one command (`lerobot-onestep bench gpu`): paper-size latency eager, in bf16 and
+  compiled, and a bench-size training run on push-v3.
 * `diagnostics`: a short training run on a synthetic bimodal task, plotted like the paper's appendix
   figure "Training dynamics and convergence analysis".
 
@@ -25,10 +27,12 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from ..configuration_onestep_flow import OneStepFlowConfig
 
-# Named model sizes as overrides of the paper's defaults. "cpu" is `OneStepFlowConfig.cpu_preset()`.
+# Named model sizes as overrides of the paper's defaults. "cpu" is `OneStepFlowConfig.cpu_preset()`; "tiny" is
+# the smoke runs' (`bench gpu --tiny`).
 MODEL_SIZES: dict[str, dict] = {
     "cpu": {"n_layers": 4, "n_heads": 4, "dim_model": 256},
     "paper": {},
+    "tiny": {"n_layers": 2, "n_heads": 2, "dim_model": 32, "timestep_embed_dim": 16},
 }
 
 CAMERA_KEY = "observation.images.top"

@@ -176,6 +176,17 @@ def build_diffusion(
     return DiffusionPolicy(config).eval()
 
 
+def build_diffusion_samplers(
+    features: Mapping, down_dims: tuple[int, ...], seed: int = 0, device: torch.device | str = "cpu", prefix: str = ""
+) -> dict[str, DiffusionPolicy]:
+    """One diffusion policy of U-Net `down_dims` per sampler of DIFFUSION_VARIANTS (the same weights), named
+    prefix + sampler."""
+    return {
+        prefix + name: build_diffusion(features, down_dims, kind, steps, seed).to(device)
+        for name, (kind, steps) in DIFFUSION_VARIANTS.items()
+    }
+
+
 def diffusion_down_dims(width: int) -> tuple[int, int, int]:
     """Diffusion Policy's U-Net widths (w, 2w, 4w), the shape of its default (512, 1024, 2048)."""
     return (width, 2 * width, 4 * width)
@@ -252,6 +263,22 @@ def install_ditx_counter(policy: OneStepFlowPolicy) -> tuple[dict[str, int], Cal
             handle.remove()
 
     return counts, remove
+
+
+def current_frame(observation: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The last frame of an observation window (B, n_obs_steps, ...): what ACT reads (n_obs_steps 1, no time axis)."""
+    return {key: value[:, -1] for key, value in observation.items()}
+
+
+def policy_chunk(policy: DiffusionPolicy | ACTPolicy, observation: dict) -> Callable[[], torch.Tensor]:
+    """One `predict_action_chunk` of a LeRobot baseline under no_grad. Its queues stay empty (select_action is
+    never called), so the observation given is the one used."""
+
+    def run() -> torch.Tensor:
+        with torch.no_grad():
+            return policy.predict_action_chunk(observation)
+
+    return run
 
 
 def chunk_at_nfe(policy: OneStepFlowPolicy, observation: dict, nfe: int) -> Callable[[], torch.Tensor]:
@@ -441,14 +468,7 @@ def run_latency(
         down_dims = tuple(diffusion_down_dims_override)
         diffusion_params = param_count(build_diffusion(features, down_dims))
 
-    def samplers(dims: tuple[int, ...], prefix: str = "") -> dict[str, DiffusionPolicy]:
-        """One diffusion policy of U-Net `dims` per sampler of DIFFUSION_VARIANTS, named prefix + sampler."""
-        return {
-            prefix + name: build_diffusion(features, dims, kind, steps, seed).to(device)
-            for name, (kind, steps) in DIFFUSION_VARIANTS.items()
-        }
-
-    diffusion = samplers(down_dims)
+    diffusion = build_diffusion_samplers(features, down_dims, seed, device)
     if act_dim_model_override is None:
         act_width, act_params = match_act_width(target, features)
     else:
@@ -457,24 +477,11 @@ def run_latency(
     act = build_act(features, act_width, seed).to(device)
     if diffusion_win_width is not None:
         win_dims = diffusion_down_dims(diffusion_win_width)
-        diffusion.update(samplers(win_dims, prefix="win_"))
-    # ACT reads the current observation only (n_obs_steps 1: no time axis).
-    act_observation = {key: value[:, -1] for key, value in observation.items()}
-
-    def diffusion_chunk(policy: DiffusionPolicy) -> Callable[[], torch.Tensor]:
-        def run() -> torch.Tensor:
-            # The queues stay empty (select_action is never called), so the window given is used.
-            with torch.no_grad():
-                return policy.predict_action_chunk(observation)
-
-        return run
-
-    def act_chunk() -> torch.Tensor:
-        with torch.no_grad():
-            return act.predict_action_chunk(act_observation)
+        diffusion.update(build_diffusion_samplers(features, win_dims, seed, device, prefix="win_"))
+    act_chunk = policy_chunk(act, current_frame(observation))
 
     # Same U-Net, 10x the calls: the FLOP counter's dispatch overhead over 100 calls is not worth paying.
-    ddim_flops = count_flops(on_device(diffusion_chunk(diffusion["ddim10"]), device, precision))
+    ddim_flops = count_flops(on_device(policy_chunk(diffusion["ddim10"], observation), device, precision))
     act_flops = count_flops(on_device(act_chunk, device, precision))
     if compile:
         for policy in (*diffusion.values(), act):
@@ -484,7 +491,7 @@ def run_latency(
         fns[f"{ratio_label}/1_uncached"] = without_inference_cache(
             policies[ratio_label], chunk_at_nfe(policies[ratio_label], observation, 1)
         )
-    fns.update({name: diffusion_chunk(p) for name, p in diffusion.items()})
+    fns.update({name: policy_chunk(p, observation) for name, p in diffusion.items()})
     fns["act"] = act_chunk
     fns = {name: on_device(fn, device, precision) for name, fn in fns.items()}
     warm, timed = plan["cpu"]
@@ -576,20 +583,14 @@ def run_camera_latency(
     onestep, act = (policy.to(device) for policy in build_camera_policies(seed))
     observation = random_observation(features, 1, CAMERA_N_OBS_STEPS, torch.Generator().manual_seed(seed))
     observation = {key: value.to(device) for key, value in observation.items()}
-    # ACT reads the current observation only (no time axis).
-    act_observation = {key: value[:, -1] for key, value in observation.items()}
     machine = machine_on(device)
 
     acting, idle = acting_and_idle(onestep)
     ditx_calls = {str(n): ditx_calls_per_chunk(onestep, observation, n) for n in CAMERA_NFES}
     ditx_ok = all(calls[acting] == int(n) and calls[idle] == 0 for n, calls in ditx_calls.items())
 
-    def act_chunk() -> torch.Tensor:
-        with torch.no_grad():
-            return act.predict_action_chunk(act_observation)
-
     fns = {str(n): on_device(chunk_at_nfe(onestep, observation, n), device, precision) for n in CAMERA_NFES}
-    fns["act"] = on_device(act_chunk, device, precision)
+    fns["act"] = on_device(policy_chunk(act, current_frame(observation)), device, precision)
     flops = {name: count_flops(fn) for name, fn in fns.items()}
     if compile:
         for policy in (onestep, act):
