@@ -525,6 +525,7 @@ def test_save_load_roundtrip_keeps_weights_ema_counter_and_actions(features, tmp
     )
 
 
+@pytest.mark.slow  # two 180M-parameter copies (the student and its EMA)
 def test_paper_size_default_instantiates(state_features):
     policy = OneStepFlowPolicy(OneStepFlowConfig(**state_features, device="cpu"))
     n = sum(p.numel() for p in policy.model.parameters())
