@@ -65,8 +65,8 @@ def test_objective_cost_times_each_objective_against_flow_matching(tmp_path):
         assert math.isfinite(ms) and ms > 0
         assert len(entry["ms_samples"][objective]) == 2
         assert entry["ratio_over_flow_matching"][objective] == ms / entry["ms_per_step"]["flow_matching"]
-    assert entry["target_met"] == (entry["ratio_over_flow_matching"]["paper"] <= 2.0)
-    assert result["target"] == "paper/flow_matching <= 2.0" and result["target_met"] == entry["target_met"]
+    assert entry["target_met"] == (entry["ratio_over_flow_matching"]["default"] <= 2.0)
+    assert result["target"] == "default/flow_matching <= 2.0" and result["target_met"] == entry["target_met"]
     assert entry["params"] > 0 and entry["batch_size"] == 8
     calls = {objective: b["teacher_ditx_calls"] for objective, b in entry["breakdown_ms"].items()}
     # The paper's RCAF: 1 long-span + recursive_steps (2) teacher calls; the default's distillation target:

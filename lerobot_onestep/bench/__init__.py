@@ -27,9 +27,10 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from ..configuration_onestep_flow import OneStepFlowConfig
 
-# Named model sizes as overrides of the paper's defaults. "cpu" is `OneStepFlowConfig.cpu_preset()`; "tiny" is
-# the smoke runs' (`bench gpu --tiny`).
+# Named model sizes as overrides of the paper's defaults. "cpu" is `OneStepFlowConfig.cpu_preset()`; "bench" is
+# the size `bench success --size bench` trains (the headline's); "tiny" is the smoke runs' (`bench gpu --tiny`).
 MODEL_SIZES: dict[str, dict] = {
+    "bench": {"n_layers": 4, "n_heads": 4, "dim_model": 128},
     "cpu": {"n_layers": 4, "n_heads": 4, "dim_model": 256},
     "paper": {},
     "tiny": {"n_layers": 2, "n_heads": 2, "dim_model": 32, "timestep_embed_dim": 16},

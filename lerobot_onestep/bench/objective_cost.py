@@ -6,12 +6,12 @@ whole batch). A training step is what lerobot-train does per batch: forward, bac
 AdamW step, `policy.update()` (the EMA teacher). The objectives alternate step by step (ABCABC...) after
 warm-up, so background load hits them alike, and medians are reported.
 
-Why the paper's target is a ratio of 2: its objective makes one batched student DiTX call over 1.75x the
+The target (a ratio of at most 2) applies to the default. For scale, the paper's objective makes one batched student DiTX call over 1.75x the
 samples (75% flow part, doubled by DTFC's second timestep, + 25% consistency part), three teacher DiTX
 calls on the 25% consistency part under no_grad (about 0.25 of a student forward+backward over the full
-batch) and one teacher encoder pass; the optimizer and EMA costs are shared. The default has no target: its
-ten teacher calls on the consistency part (the 10-step Euler sampler it distills) and the energy score's 8
-draws per observation in the student's call make it dearer by design.
+batch) and one teacher encoder pass; the optimizer and EMA costs are shared. The default adds ten teacher calls
+on the consistency part (the 10-step Euler sampler it distills) and the energy score's 8 draws per
+observation in the student's call; the breakdown says where its step's time goes.
 
     python -m lerobot_onestep.bench.objective_cost [--quick] [--image] [--profile] [--json PATH]
 """
@@ -46,7 +46,7 @@ from . import (
 # The objectives timed, each against BASELINE; TARGET_RATIO applies to TARGET_OBJECTIVE's ratio.
 OBJECTIVES_TIMED = ("default", "paper", "flow_matching")
 BASELINE = "flow_matching"
-TARGET_OBJECTIVE = "paper"
+TARGET_OBJECTIVE = "default"
 TARGET_RATIO = 2.0
 STATE_DIM, ACTION_DIM, IMAGE_SHAPE = 39, 4, (3, 84, 84)
 DEFAULT_BATCH = 64
@@ -54,8 +54,9 @@ DEFAULT_BATCH = 64
 # DEFAULT_BATCH takes longer than PAPER_STEP_BUDGET_S on this machine.
 PAPER_FALLBACK_BATCH = 16
 PAPER_STEP_BUDGET_S = 20.0
-DEFAULT_STEPS = {"cpu": 20, "paper": 5}
-DEFAULT_WARMUP = {"cpu": 3, "paper": 1}
+DEFAULT_SIZES = ("bench", "cpu")
+DEFAULT_STEPS = {"bench": 20, "cpu": 20, "paper": 5}
+DEFAULT_WARMUP = {"bench": 3, "cpu": 3, "paper": 1}
 
 
 def training_step(policy: OneStepFlowPolicy, optimizer: torch.optim.Optimizer, batch: dict) -> float:
@@ -163,7 +164,7 @@ def _per_size(value, label: str, default: Mapping[str, int], fallback: int) -> i
 
 
 def run_objective_cost(
-    sizes: SizeSpec = ("cpu", "paper"),
+    sizes: SizeSpec = DEFAULT_SIZES,
     batch_size: int | Mapping[str, int] | None = None,
     steps: int | Mapping[str, int] | None = None,
     warmup: int | Mapping[str, int] | None = None,
@@ -176,10 +177,10 @@ def run_objective_cost(
     """Median ms per training step of each objective in `OBJECTIVES_TIMED`, per model size.
 
     Args:
-        sizes: model sizes ("cpu", "paper") or {label: config overrides}.
+        sizes: model sizes (names of `bench.MODEL_SIZES`: "bench", "cpu", "paper") or {label: config overrides}.
         batch_size: one batch size for every size, {label: batch size}, or None: 64, except that the
             "paper" size drops to 16 when a warm-up step of the paper's objective at 64 takes >= 20 s.
-        steps: timed steps per objective (int or per label); None: 20 at CPU size, 5 at paper size.
+        steps: timed steps per objective (int or per label); None: 20 at bench and CPU size, 5 at paper size.
         warmup: untimed steps per objective before timing (int or per label); None: 3 / 1.
         image: add one 84x84 camera (and with it the ResNet-18 encoder) to the state-only inputs.
         json_path: where to write the result, or None.
@@ -191,7 +192,7 @@ def run_objective_cost(
         {"machine", "features", "step", "sizes": {label: {"model", "params", "batch_size", "batch_note", "steps",
         "warmup", "ms_per_step": {objective: ms}, "ms_samples", "ratio_over_flow_matching",
         "flop_ratio_over_flow_matching", "target_met", "breakdown_ms", "flops_per_step"}},
-        "target": "paper/flow_matching <= 2.0", "target_met"}.
+        "target": "default/flow_matching <= 2.0", "target_met"}.
     """
     features = vector_features(STATE_DIM, ACTION_DIM, image_shape=IMAGE_SHAPE if image else None)
     result = {
@@ -314,7 +315,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="CPU size only, 1 warm-up + 6 timed steps.")
     parser.add_argument("--image", action="store_true", help="Add one 84x84 camera to the inputs.")
     parser.add_argument("--profile", action="store_true", help="Print a torch.profiler table of one step per objective.")
-    parser.add_argument("--sizes", nargs="+", default=None, choices=["cpu", "paper"])
+    parser.add_argument(
+        "--sizes", nargs="+", default=None, choices=["bench", "cpu", "paper"], help="default: bench cpu"
+    )
     parser.add_argument("--batch-size", type=int, default=None)
     parser.add_argument("--steps", type=int, default=None)
     parser.add_argument("--warmup", type=int, default=None)
@@ -323,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    sizes = args.sizes or (["cpu"] if args.quick else ["cpu", "paper"])
+    sizes = args.sizes or (["cpu"] if args.quick else list(DEFAULT_SIZES))
     steps = args.steps if args.steps is not None else (6 if args.quick else None)
     warmup = args.warmup if args.warmup is not None else (1 if args.quick else None)
     # The verdict is printed; a missed target is a finding to report, not a failed run.
