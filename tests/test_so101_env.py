@@ -59,7 +59,7 @@ def run_expert_episode(env: SO101PickPlaceEnv, seed: int) -> list[tuple[bool, bo
 def test_config_features_match_the_observations_and_names(env):
     cfg = OneStepSO101EnvConfig()
     observation, info = env.reset(seed=0)
-    assert info == {"is_success": False}
+    assert info == {"is_success": False, "progress": None}
     for key in ("agent_pos", "environment_state"):
         assert observation[key].shape == cfg.features[key].shape and observation[key].dtype == np.float32
     assert env.action_space.shape == cfg.features[ACTION].shape

@@ -113,7 +113,10 @@ def evaluate_loaded_policy(
 
     Returns:
         A dict with `n_episodes`, `successes`, `success_rate`, `success_ci95` (Wilson), `mean_episode_length`,
-        `median_chunk_latency_ms`, `n_chunks` and `per_episode` (seed, success, length, sum_reward).
+        `median_chunk_latency_ms`, `n_chunks` and `per_episode` (seed, success, length, sum_reward). On an env
+        that reports its progress (SO-101 pick-place: `progress_stages`), each episode also has `progress`
+        (the last stage it reached, or None) and the summary `progress_rates` ({stage: the fraction of
+        episodes that reached it}).
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
@@ -125,6 +128,8 @@ def evaluate_loaded_policy(
     vec_env = envs[env_cfg.type][0]
 
     per_episode: list[dict[str, Any]] = []
+    stages = _env_attribute(vec_env, "progress_stages")
+    stages = tuple(stages[0]) if stages else None
     was_training = policy.training
     policy.eval()
     bar = tqdm(total=len(seeds), desc=f"eval {env_cfg.task}", unit="ep", disable=not progress)
@@ -133,6 +138,7 @@ def evaluate_loaded_policy(
             for first in range(0, len(seeds), batch_size):
                 batch_seeds = seeds[first : first + batch_size]
                 padded = batch_seeds + [batch_seeds[-1] + 1 + i for i in range(batch_size - len(batch_seeds))]
+                finished_before = _env_attribute(vec_env, "finished_progress")
                 data = rollout(
                     env=vec_env,
                     policy=policy,
@@ -145,6 +151,7 @@ def evaluate_loaded_policy(
                 )
                 # `done` is cumulative: its first True is the episode's last step.
                 lengths = torch.argmax(data["done"].to(torch.int), dim=1) + 1
+                reached = _episode_progress(vec_env, finished_before)
                 for i, seed in enumerate(batch_seeds):
                     n = int(lengths[i])
                     per_episode.append(
@@ -153,6 +160,7 @@ def evaluate_loaded_policy(
                             "success": bool(data["success"][i, :n].any()),
                             "length": n,
                             "sum_reward": float(data["reward"][i, :n].sum()),
+                            **({"progress": reached[i]} if reached is not None else {}),
                         }
                     )
                     if return_trajectories:
@@ -179,8 +187,43 @@ def evaluate_loaded_policy(
         "median_chunk_latency_ms": float(np.median(latency.ms)) if latency.ms else float("nan"),
         "n_chunks": len(latency.ms),
         "seeds": [seeds[0], seeds[-1]],
+        **({"progress_rates": progress_rates(stages, [e["progress"] for e in per_episode])} if stages else {}),
         "per_episode": per_episode,
     }
+
+
+def progress_rates(stages: Sequence[str], reached: Sequence[str | None]) -> dict[str, float]:
+    """{stage: the fraction of episodes whose last stage reached is that one or a later one of `stages`}."""
+    if not reached:
+        raise ValueError("progress_rates needs at least one episode.")
+    index = {stage: i for i, stage in enumerate(stages)}
+    unknown = sorted({r for r in reached if r is not None and r not in index})
+    if unknown:
+        raise ValueError(f"progress stages {unknown} are not among {list(stages)}.")
+    depth = [index[r] + 1 if r is not None else 0 for r in reached]
+    return {stage: sum(d > i for d in depth) / len(depth) for i, stage in enumerate(stages)}
+
+
+def _env_attribute(vec_env, name: str) -> list | None:
+    """`name` of every sub-env (through its wrappers; a list as a copy), or None when the env has no such
+    attribute."""
+    try:
+        return [list(v) if isinstance(v, list) else v for v in vec_env.get_attr(name)]
+    except AttributeError:
+        return None
+
+
+def _episode_progress(vec_env, finished_before: list | None) -> list | None:
+    """The last progress stage of the episode each sub-env just ran: the first episode it finished since
+    `finished_before` (its `finished_progress` before the rollout), else the one still running."""
+    if finished_before is None:
+        return None
+    finished_after = _env_attribute(vec_env, "finished_progress")
+    running = _env_attribute(vec_env, "progress")
+    return [
+        after[len(before)] if len(after) > len(before) else current
+        for before, after, current in zip(finished_before, finished_after, running, strict=True)
+    ]
 
 
 def multimodal_summary(

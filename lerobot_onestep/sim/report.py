@@ -20,8 +20,8 @@ def seed_groups(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 
     Each group has `task`, `method`, `step`, `num_inference_steps`, `seeds` and `success` (the per-seed
     success rates, in seed order), `mean` and `sd` (the sample standard deviation, 0 for one seed), `min`
-    and `max`, and the means of `mode_commitment` and `route_share_distance` over the seeds that have
-    them (None where none has). Rows written before seeds existed count as one seed, None.
+    and `max`, and the means of `mode_commitment`, `route_share_distance` and each stage of
+    `progress_rates` over the seeds that have them (None where none has). Rows written before seeds existed count as one seed, None.
     """
     groups: dict[tuple, list[dict[str, Any]]] = {}
     for r in rows:
@@ -35,6 +35,7 @@ def seed_groups(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
             values = [r[key] for r in members if r.get(key) is not None]
             return statistics.fmean(values) if values else None
 
+        progress = [r["progress_rates"] for r in members if r.get("progress_rates")]
         out.append({
             "task": task,
             "method": method,
@@ -48,6 +49,10 @@ def seed_groups(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
             "max": max(success),
             "mode_commitment": mean_of("mode_commitment"),
             "route_share_distance": mean_of("route_share_distance"),
+            # Each stage's rate, the mean over the seeds that report progress (None where none does).
+            "progress_rates": {stage: statistics.fmean(p[stage] for p in progress) for stage in progress[0]}
+            if progress
+            else None,
         })
     return out
 
@@ -92,16 +97,29 @@ def _distance(row: dict[str, Any]) -> str:
     return "-" if distance is None else f"{distance:.2f}"
 
 
+def progress_cell(rates: dict[str, float] | None) -> str:
+    """A row's `progress_rates` as "grasped 0.40 / lifted 0.20 / ...", "-" when it has none."""
+    return "-" if not rates else " / ".join(f"{stage} {rate:.2f}" for stage, rate in rates.items())
+
+
 def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     """A GitHub-markdown table of evaluation summaries (with mode commitment, routes and jerk columns
-    when any row has them, a training-step column when the rows are a learning curve, and a seed column
-    when they come from several training seeds)."""
+    when any row has them, a progress column when any row reports how far its episodes got, a
+    training-step column when the rows are a learning curve, and a seed column when they come from
+    several training seeds)."""
     multimodal = any("mode_commitment" in r for r in rows)
+    with_progress = any(r.get("progress_rates") for r in rows)
     with_step = len({r.get("step") for r in rows}) > 1
     with_seed = len({r.get("seed") for r in rows} - {None}) > 1  # rows without one: the default seed
     columns = [*TABLE_COLUMNS[:2], *(["step"] if with_step else []), *(["seed"] if with_seed else []), *TABLE_COLUMNS[2:]]
-    header = [*columns, *(MULTIMODAL_COLUMNS if multimodal else ())]
-    cells = [header, *(table_row(r, multimodal, with_step, with_seed) for r in rows)]
+    header = [*columns, *(MULTIMODAL_COLUMNS if multimodal else ()), *(["progress"] if with_progress else [])]
+    cells = [
+        header,
+        *(
+            [*table_row(r, multimodal, with_step, with_seed), *([progress_cell(r.get("progress_rates"))] if with_progress else [])]
+            for r in rows
+        ),
+    ]
     widths = [max(len(line[i]) for line in cells) for i in range(len(header))]
 
     def fmt(line: list[str]) -> str:
@@ -307,6 +325,23 @@ def learning_curve_table(rows: Sequence[dict[str, Any]], task: str) -> str:
     return "\n".join(lines)
 
 
+def progress_table(rows: Sequence[dict[str, Any]], task: str) -> str:
+    """How far one task's episodes got, a row per method and training step: each stage's rate (the mean
+    over the training seeds) beside success. Empty when no row of the task reports progress."""
+    groups = [g for g in seed_groups([r for r in rows if r["task"] == task]) if g["progress_rates"]]
+    if not groups:
+        return ""
+    stages = list(groups[0]["progress_rates"])
+    lines = [
+        "| method | step | seeds | " + " | ".join(stages) + " |",
+        "| --- | --- | --- | " + " | ".join("---" for _ in stages) + " |",
+    ]
+    for g in groups:
+        rates = " | ".join(f"{g['progress_rates'][stage]:.2f}" for stage in stages)
+        lines.append(f"| {g['method']} | {g['step'] if g['step'] is not None else '-'} | {len(g['seeds'])} | {rates} |")
+    return "\n".join(lines)
+
+
 def route_share_table(rows: Sequence[dict[str, Any]], task: str) -> str:
     """A markdown table of the routes `task`'s rollouts took, per method and training step: the count of
     each route and of blends, mode commitment and the route-share distance to the demonstrations
@@ -383,6 +418,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"**{task}** ({'/'.join(map(str, sorted(n)))} episodes)\n\n{learning_curve_table(rows, task)}\n")
         if routes := route_share_table(rows, task):
             print(f"Routes of **{task}**:\n\n{routes}\n")
+        if progress := progress_table(rows, task):
+            print(f"How far the episodes of **{task}** got:\n\n{progress}\n")
     if args.figure:
         print(f"Wrote {plot_learning_curves(rows, args.figure, title=args.title)}")
 
