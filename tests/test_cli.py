@@ -510,6 +510,10 @@ def test_learning_curve_trains_one_run_and_evaluates_each_checkpoint(monkeypatch
     assert [(r["method"], r["step"]) for r in rows] == [
         ("fm10", 10), ("fm1", 10), ("maniflow", 10), ("fm10", 30), ("fm1", 30), ("maniflow", 30)
     ]
+    # Each row carries the speed of the training segment that led to it: 10 steps from scratch, then 20
+    # continued from the step-10 checkpoint.
+    assert [r["train_steps"] for r in rows] == [10, 10, 10, 20, 20, 20]
+    assert all(r["train_segment_s"] >= 0 and r["train_steps_per_s"] > 0 for r in rows)
     assert (tmp_path / "learning_curves.png").stat().st_size > 0
     assert "| step |" in (tmp_path / "results.md").read_text().replace("step  ", "step ")
 

@@ -388,13 +388,23 @@ def run_success_benchmark(
                 if not spec["continuing"]:
                     _replace_run(spec["dir"], keep=resume)
                 print(f"[{task}] training {spec['dir'].name} ({names}) to step {step} of {steps} ...", flush=True)
+                from_step = (last_checkpoint_step(spec["dir"]) or 0) if spec["continuing"] else 0
                 t = time.perf_counter()
                 checkpoint = train_policy(
                     data_root, spec["dir"], spec["flags"], steps=steps, batch_size=batch_size,
                     save_freq=save_freq, stop_at=step, resume=spec["continuing"], seed=seed, device=device,
                 )
                 key = f"{task}/{spec['dir'].name}"
-                meta["train_s"][key] = meta["train_s"].get(key, 0.0) + time.perf_counter() - t
+                segment_s = time.perf_counter() - t
+                meta["train_s"][key] = meta["train_s"].get(key, 0.0) + segment_s
+                # The training speed of the segment that led to this step (lerobot-train's start-up included).
+                speed = {"train_steps": step - from_step, "train_segment_s": round(segment_s, 1)}
+                speed["train_steps_per_s"] = round(speed["train_steps"] / segment_s, 3) if step > from_step else None
+                print(
+                    f"[{task}] {spec['dir'].name}: steps {from_step}-{step} trained in {segment_s:.0f} s"
+                    + (f" ({speed['train_steps_per_s']:.2f} steps/s)" if speed["train_steps_per_s"] else ""),
+                    flush=True,
+                )
                 spec["continuing"] = True
                 for method in pending:
                     result = evaluate_policy(
@@ -410,7 +420,7 @@ def run_success_benchmark(
                     )
                     rows.append({
                         "method": method.name, "step": step, "seed": seed,
-                        "train_flags": [relative_flag(flag, out) for flag in spec["flags"]],
+                        "train_flags": [relative_flag(flag, out) for flag in spec["flags"]], **speed,
                         **result, "checkpoint": relative_to(checkpoint, out),
                     })
                     write_report(rows, out, meta, title=f"Success rates ({steps} steps, {demos} demos)")
