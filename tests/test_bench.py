@@ -211,8 +211,14 @@ def test_latency_camera_row_times_both_so101_camera_policies_at_bench_size(tmp_p
         assert entry["image_features"] == list(CAMERA_KEYS) and entry["vision_backbone"] == "resnet18"
         assert 0 < entry["image_encoder_params"] < entry["params"]
     assert onestep["flops_per_chunk"]["10"] > onestep["flops_per_chunk"]["1"] > 0 and act["flops_per_chunk"] > 0
+    # A pixel training step of each at the camera harness's batch, the default objective for onestep_flow.
+    assert result["training"]["batch_size"] == 32 and result["training"]["repeats"] == {"warmup": 0, "timed": 1}
+    assert onestep["objective"] == "default"
+    assert onestep["training_step_ms"] > 0 and act["training_step_ms"] > 0
+    assert "training step, batch 32" in out
     assert result["ratios"] == {
-        "onestep_nfe1_over_act": onestep["1"] / act["ms"], "nfe10_over_nfe1": onestep["10"] / onestep["1"]
+        "onestep_nfe1_over_act": onestep["1"] / act["ms"], "nfe10_over_nfe1": onestep["10"] / onestep["1"],
+        "training_step_onestep_over_act": onestep["training_step_ms"] / act["training_step_ms"],
     }
     assert all_finite(result)
 
@@ -304,3 +310,19 @@ def test_same_run_ignores_the_data_loader_workers_only(tmp_path):
         assert _same_run(run, data, flags, 30, 8, 10)
         assert not _same_run(run, data, flags, 40, 8, 10)
         assert not _same_run(run, data, flags[:1], 30, 8, 10)
+
+
+def test_camera_row_training_step_trains_both_policies():
+    from lerobot_onestep.bench.latency import camera_training_batches, training_step_fn
+
+    onestep, act = build_camera_policies()
+    onestep_batch, act_batch = camera_training_batches(onestep, act, batch_size=2)
+    assert onestep_batch["observation.images.front"].shape == (2, 1, 3, 64, 64)
+    assert act_batch["observation.images.front"].shape == (2, 3, 64, 64)
+    assert torch.equal(act_batch["observation.images.wrist"], onestep_batch["observation.images.wrist"][:, 0])
+    for policy, batch in ((onestep, onestep_batch), (act, act_batch)):
+        before = [p.detach().clone() for p in policy.parameters() if p.requires_grad]
+        loss = training_step_fn(policy, batch, torch.device("cpu"))()
+        assert torch.isfinite(loss)
+        after = [p for p in policy.parameters() if p.requires_grad]
+        assert any(not torch.equal(b, a) for b, a in zip(before, after, strict=True))

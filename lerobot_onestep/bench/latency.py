@@ -27,7 +27,9 @@ The camera row (`--camera`, timed on its own) is the SO-101 `pixels_agent_pos` t
 `observation.state` (6 joint positions) and two 3x64x64 cameras (`observation.images.front`, `.wrist`),
 one observation step, horizon 16 / 8 executed, 6-d actions; onestep_flow at bench size (DiTX 4 x 128) at
 NFE 1 and 10 against ACT at bench size (width 104, chunking 16 / 8). Each policy's ResNet-18 (trained from
-scratch: no download) encodes both cameras inside the timed chunk, once per chunk whatever the NFE.
+scratch: no download) encodes both cameras inside the timed chunk, once per chunk whatever the NFE. The
+row also times a training step of each at the camera harness's batch (32; forward, backward, clipping,
+the optimizer step, the EMA update): what a pixel run costs a step on this machine.
 
     python -m lerobot_onestep.bench.latency [--quick] [--json PATH] [--device cuda] [--precision bf16] [--compile]
     python -m lerobot_onestep.bench.latency --camera [--quick] [--json PATH]
@@ -89,9 +91,11 @@ CAMERA_NFES = (1, 10)
 
 # (warm-up rounds, timed rounds) per group of variants.
 REPEATS = {
-    "full": {"cpu": (3, 30), "paper": (2, 10), "matmul": (1, 7), "camera": (5, 50)},
-    "quick": {"cpu": (2, 8), "paper": (1, 3), "matmul": (1, 3), "camera": (1, 3)},
+    "full": {"cpu": (3, 30), "paper": (2, 10), "matmul": (1, 7), "camera": (5, 50), "camera_train": (1, 5)},
+    "quick": {"cpu": (2, 8), "paper": (1, 3), "matmul": (1, 3), "camera": (1, 3), "camera_train": (0, 1)},
 }
+# The batch of the camera row's training steps: the camera harness's (`bench success --batch-size 32`).
+CAMERA_TRAIN_BATCH = 32
 
 
 # ========= timing helpers ============
@@ -359,6 +363,44 @@ def build_camera_policies(seed: int = 0) -> tuple[OneStepFlowPolicy, ACTPolicy]:
     return onestep, act
 
 
+def camera_training_batches(onestep: OneStepFlowPolicy, act: ACTPolicy, batch_size: int, seed: int = 0) -> tuple[dict, dict]:
+    """One random training batch per camera-row policy: onestep_flow's observation windows (B, 1, ...) and
+    ACT's current frames (B, ...), the same images, each with its own chunk of actions (horizon 16)."""
+    g = torch.Generator().manual_seed(seed)
+    window = random_observation(camera_features(), batch_size, CAMERA_N_OBS_STEPS, g)
+    actions = torch.rand(batch_size, HORIZON, SO101_ACTION_DIM, generator=g) * 2 - 1
+    is_pad = torch.zeros(batch_size, HORIZON, dtype=torch.bool)
+    onestep_batch = {**window, "action": actions, "action_is_pad": is_pad}
+    chunk = act.config.chunk_size
+    act_batch = {**current_frame(window), "action": actions[:, :chunk], "action_is_pad": is_pad[:, :chunk]}
+    return onestep_batch, act_batch
+
+
+def training_step_fn(policy, batch: dict, device: torch.device) -> Callable[[], object]:
+    """One lerobot-train step of `policy` on `batch`: forward, backward, gradient clipping, the optimizer's
+    step (the policy's own preset) and `policy.update()` where it has one (onestep_flow's EMA)."""
+    from ..configuration_onestep_flow import GRAD_CLIP_NORM
+
+    batch = {key: value.to(device) for key, value in batch.items()}
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    params = [p for p in policy.parameters() if p.requires_grad]
+
+    def run() -> object:
+        policy.train()
+        loss, _ = policy.forward(batch)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, GRAD_CLIP_NORM)
+        optimizer.step()
+        if hasattr(policy, "update"):
+            policy.update()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        return loss
+
+    return run
+
+
 # ========= benchmark ============
 
 
@@ -562,8 +604,11 @@ def run_camera_latency(
     precision: str = "fp32",
     compile: bool = False,
     verbose: bool = True,
+    train_repeats: tuple[int, int] | None = None,
+    train_batch_size: int = CAMERA_TRAIN_BATCH,
 ) -> dict:
-    """Time the camera row (module docstring): onestep_flow at NFE 1 and 10 and ACT, round-robin.
+    """Time the camera row (module docstring): onestep_flow at NFE 1 and 10 and ACT, round-robin, then one
+    training step of each (the default objective; ACT's own loss) at the camera harness's batch.
 
     Args:
         quick: `REPEATS["quick"]["camera"]` rounds instead of the full mode's.
@@ -574,6 +619,8 @@ def run_camera_latency(
         precision: "fp32", or "bf16" (bfloat16 autocast).
         compile: time `torch.compile(policy.predict_action_chunk)` of both policies.
         verbose: print the block.
+        train_repeats: (warm-up, timed) training steps of each policy, overriding the mode's.
+        train_batch_size: the training steps' batch.
     """
     if precision not in PRECISIONS:
         raise ValueError(f"precision={precision!r} is invalid: expected one of {sorted(PRECISIONS)}.")
@@ -596,6 +643,20 @@ def run_camera_latency(
         for policy in (onestep, act):
             policy.predict_action_chunk = torch.compile(policy.predict_action_chunk)
     measured = round_robin_ms(fns, warm, timed)
+
+    # What a pixel training step costs (the camera harness's batch), after the chunks were timed: training
+    # moves the weights, which the chunk timings above do not depend on.
+    train_warm, train_timed = (
+        train_repeats if train_repeats is not None else REPEATS["quick" if quick else "full"]["camera_train"]
+    )
+    onestep_batch, act_batch = camera_training_batches(onestep, act, train_batch_size, seed)
+    train_ms = round_robin_ms(
+        {"onestep_flow": training_step_fn(onestep, onestep_batch, device), "act": training_step_fn(act, act_batch, device)},
+        train_warm,
+        train_timed,
+    )
+    onestep.eval()
+    act.eval()
 
     encoder = onestep.model.encoder
     result = {
@@ -626,6 +687,8 @@ def run_camera_latency(
             "acting_model": "ema_model" if onestep.config.use_ema_for_inference else "model",
             "ditx_calls": ditx_calls,
             "flops_per_chunk": {str(n): flops[str(n)] for n in CAMERA_NFES},
+            "training_step_ms": train_ms["onestep_flow"],
+            "objective": onestep.config.objective,
         },
         "act": {
             "ms": measured["act"],
@@ -640,10 +703,17 @@ def run_camera_latency(
             "params_at_inference": act_inference_params(act),
             "image_encoder_params": param_count(act.model.backbone),
             "flops_per_chunk": flops["act"],
+            "training_step_ms": train_ms["act"],
+        },
+        "training": {
+            "batch_size": train_batch_size,
+            "repeats": {"warmup": train_warm, "timed": train_timed},
+            "step": "forward + backward + clip_grad_norm + the policy's optimizer step (+ EMA update for onestep_flow)",
         },
         "ratios": {
             "onestep_nfe1_over_act": measured["1"] / measured["act"],
             "nfe10_over_nfe1": measured["10"] / measured["1"],
+            "training_step_onestep_over_act": train_ms["onestep_flow"] / train_ms["act"],
         },
         "ditx_calls_ok": ditx_ok,
     }
@@ -676,6 +746,11 @@ def format_camera_table(result: Mapping) -> str:
     lines.append(
         f"{label:<30}{a['params'] / 1e6:>9.2f}M{a['image_encoder_params'] / 1e6:>9.2f}M{a['ms']:>10.2f}"
         f"{a['flops_per_chunk'] / 1e9:>10.3f}  ({a['params_at_inference'] / 1e6:.2f}M at inference)"
+    )
+    t = result["training"]
+    lines.append(
+        f"training step, batch {t['batch_size']} (median of {t['repeats']['timed']}): onestep_flow "
+        f"({e['objective']}) {e['training_step_ms'] / 1e3:.2f} s, act {a['training_step_ms'] / 1e3:.2f} s"
     )
     lines.extend(f"{name}: {value:.4f}" for name, value in result["ratios"].items())
     lines.append(f"NFE N makes exactly N DiTX calls: {result['ditx_calls_ok']}")
