@@ -14,10 +14,11 @@ import os
 import sys
 from collections.abc import Sequence
 
-# Defaults of `demo`: (full run, --fast).
+# Defaults of `demo`: (full run, --fast). The full run's: on reach-v3 at bench size, 1,500 steps on 60
+# demonstrations reached 1.00 at 1 NFE (50 episodes), 1,000 steps on 30 0.90 and 2,000 steps on 30 0.96.
 DEMO_DEFAULTS = {
-    "steps": (1000, 200),
-    "episodes_train": (30, 10),
+    "steps": (1500, 200),
+    "episodes_train": (60, 10),
     "episodes_eval": (50, 10),
 }
 

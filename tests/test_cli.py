@@ -267,6 +267,20 @@ def test_demo_arguments():
     assert args.policy_arg == ["--policy.n_layers=2"] and args.out == "outputs/demo"
 
 
+def test_demo_runs_the_measured_budget(monkeypatch):
+    """`lerobot-onestep demo` hands run_demo the budget its docs quote (1,500 steps on 60 demonstrations,
+    50 evaluation episodes; --fast 200 / 10 / 10), and an explicit flag wins."""
+    from lerobot_onestep import cli
+    from lerobot_onestep.sim import benchmark
+
+    seen = []
+    monkeypatch.setattr(benchmark, "run_demo", lambda out, **kwargs: seen.append(kwargs))
+    for argv in (["demo"], ["demo", "--fast"], ["demo", "--steps", "9"]):
+        assert cli.main(argv) in (0, None)
+    budgets = [(k["steps"], k["episodes_train"], k["episodes_eval"]) for k in seen]
+    assert budgets == [(1500, 60, 50), (200, 10, 10), (9, 60, 50)]
+
+
 def test_bench_latency_delegates_to_the_latency_module(monkeypatch, tmp_path):
     import lerobot_onestep.bench.latency as latency
 
