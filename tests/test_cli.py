@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -312,6 +313,7 @@ def test_demo_runs_end_to_end_and_lerobot_eval_accepts_the_env(tmp_path):
         assert not {e["seed"] for e in row["per_episode"]} & set(results["demo_seeds"])
     assert (out / "success.png").stat().st_size > 0
     assert "| onestep_flow@1 " in (out / "results.md").read_text()
+    assert not Path(results["checkpoint"]).is_absolute()  # relative to --out
 
     # The same checkpoint through LeRobot's own lerobot-eval and our registered env type.
     eval_dir = tmp_path / "eval"
@@ -321,7 +323,7 @@ def test_demo_runs_end_to_end_and_lerobot_eval_accepts_the_env(tmp_path):
             sys.executable,
             "-c",
             shim,
-            f"--policy.path={results['checkpoint']}",
+            f"--policy.path={out / results['checkpoint']}",
             "--env.type=onestep_metaworld",
             "--env.task=reach-v3",
             "--env.episode_length=20",

@@ -288,7 +288,8 @@ def test_pixel_track_trains_evaluates_and_lerobot_eval_runs_its_checkpoint(tmp_p
     run_cli([lerobot_cli("lerobot-onestep"), *args], cwd=tmp_path)
     (row,) = json.loads((out / "results.json").read_text())["results"]
     assert row["method"] == "onestep_flow" and row["n_episodes"] == 1 and row["n_chunks"] > 0
-    checkpoint = Path(row["checkpoint"])
+    assert not Path(row["checkpoint"]).is_absolute()  # results name checkpoints relative to --out
+    checkpoint = out / row["checkpoint"]
     config = json.loads((checkpoint / "config.json").read_text())
     assert set(config["input_features"]) == {OBS_STATE, f"{OBS_IMAGES}.front", f"{OBS_IMAGES}.wrist"}
     info = json.loads((out / "data" / SO101_TASK / "meta" / "info.json").read_text())

@@ -246,7 +246,10 @@ def make_figures(
     figure_flows(flow_runs, [b for _, _, b in runs], out_dir / "flows.png", n_samples, seed)
     summary = {
         "task": task,
-        "results": [{k: v for k, v in row.items() if k not in ("per_episode", "train_flags")} for row in rows],
+        "results": [
+            {**{k: v for k, v in row.items() if k not in ("per_episode", "train_flags")}, "checkpoint": str(row["checkpoint"])}
+            for row in rows
+        ],
         "bench": [str(b) for b in bench_dirs],
         "flow_frames": list(frames),
         "n_chunks": n_chunks,
