@@ -119,8 +119,13 @@ def test_episode_truncates_at_episode_length_without_rendering():
         for step in range(4):
             _, _, terminated, truncated, info = env.step(hold)
             assert not terminated and not info["is_success"]
+            assert info["progress"] is None  # holding still reaches no stage
         assert truncated and step == 3
         assert not env._renderers  # state observations never touch OpenGL
+        # The finished episode's progress is recorded, and a reset keeps the record.
+        assert env.finished_progress == [None] and not env.cube_grasped()
+        env.reset(seed=4)
+        assert env.progress is None and env.finished_progress == [None]
     finally:
         env.close()
 

@@ -52,21 +52,6 @@ def test_the_expert_reaches_every_stage_in_order_and_success_last(expert_runs):
         assert depth == sorted(depth)
 
 
-def test_holding_still_reaches_no_stage_and_the_finished_episode_is_recorded():
-    env = SO101PickPlaceEnv(episode_length=20)
-    try:
-        hold = env.reset(seed=3)[0]["agent_pos"]
-        for _ in range(20):
-            _, _, _, truncated, info = env.step(hold)
-            assert info["progress"] is None
-        assert truncated and env.finished_progress == [None]
-        assert not env.cube_grasped()
-        env.reset(seed=4)
-        assert env.progress is None and env.finished_progress == [None]  # a reset keeps the record
-    finally:
-        env.close()
-
-
 def test_lifted_needs_the_grasp(monkeypatch):
     """A cube raised without both jaws on it (knocked up, say) is not 'lifted'."""
     env = SO101PickPlaceEnv()

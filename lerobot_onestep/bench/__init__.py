@@ -25,7 +25,7 @@ from torch import nn
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from ..configuration_onestep_flow import OneStepFlowConfig
+from ..configuration_onestep_flow import GRAD_CLIP_NORM, OneStepFlowConfig
 
 # Named model sizes as overrides of the paper's defaults. "cpu" is `OneStepFlowConfig.cpu_preset()`; "bench" is
 # the size `bench success --size bench` trains (the headline's); "tiny" is the smoke runs' (`bench gpu --tiny`).
@@ -92,6 +92,21 @@ def random_observation(features: Mapping, batch_size: int, n_obs_steps: int, gen
         else:
             batch[key] = torch.rand(shape, generator=generator) * 2 - 1
     return batch
+
+
+def train_step(policy: nn.Module, optimizer: torch.optim.Optimizer, batch: dict) -> torch.Tensor:
+    """One lerobot-train step of any LeRobot policy: forward, backward, gradient clipping over the optimizer's
+    parameters (`GRAD_CLIP_NORM`), the optimizer's step and `policy.update()` where the policy has one
+    (onestep_flow's EMA teacher). Returns the loss."""
+    loss, _ = policy.forward(batch)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    torch.nn.utils.clip_grad_norm_(params, GRAD_CLIP_NORM)
+    optimizer.step()
+    if hasattr(policy, "update"):
+        policy.update()
+    return loss
 
 
 def param_count(module: nn.Module) -> int:

@@ -69,6 +69,7 @@ from . import (
     param_count,
     random_observation,
     resolve_sizes,
+    train_step,
     vector_features,
     write_json,
 )
@@ -376,24 +377,15 @@ def camera_training_batches(onestep: OneStepFlowPolicy, act: ACTPolicy, batch_si
     return onestep_batch, act_batch
 
 
-def training_step_fn(policy, batch: dict, device: torch.device) -> Callable[[], object]:
-    """One lerobot-train step of `policy` on `batch`: forward, backward, gradient clipping, the optimizer's
-    step (the policy's own preset) and `policy.update()` where it has one (onestep_flow's EMA)."""
-    from ..configuration_onestep_flow import GRAD_CLIP_NORM
-
+def training_step_fn(policy, batch: dict, device: torch.device) -> Callable[[], torch.Tensor]:
+    """One lerobot-train step (`bench.train_step`) of `policy` on `batch` with the policy's own optimizer
+    preset, synchronised on CUDA; returns the loss."""
     batch = {key: value.to(device) for key, value in batch.items()}
     optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
-    params = [p for p in policy.parameters() if p.requires_grad]
 
-    def run() -> object:
+    def run() -> torch.Tensor:
         policy.train()
-        loss, _ = policy.forward(batch)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, GRAD_CLIP_NORM)
-        optimizer.step()
-        if hasattr(policy, "update"):
-            policy.update()
+        loss = train_step(policy, optimizer, batch)
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         return loss

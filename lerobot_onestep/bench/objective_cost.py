@@ -39,6 +39,7 @@ from . import (
     param_count,
     random_observation,
     resolve_sizes,
+    train_step,
     vector_features,
     write_json,
 )
@@ -60,14 +61,10 @@ DEFAULT_WARMUP = {"bench": 3, "cpu": 3, "paper": 1}
 
 
 def training_step(policy: OneStepFlowPolicy, optimizer: torch.optim.Optimizer, batch: dict) -> float:
-    """One lerobot-train step (forward, backward, clip, AdamW, EMA update); returns its wall time in s."""
+    """One lerobot-train step (`bench.train_step`: forward, backward, clip, AdamW, EMA update); returns its
+    wall time in s."""
     start = time.perf_counter()
-    loss, _ = policy.forward(batch)
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), GRAD_CLIP_NORM)
-    optimizer.step()
-    policy.update()
+    train_step(policy, optimizer, batch)
     return time.perf_counter() - start
 
 

@@ -64,10 +64,14 @@ def seed_cell(group: dict[str, Any]) -> str:
 
 
 def table_row(
-    row: dict[str, Any], multimodal: bool = False, with_step: bool = False, with_seed: bool = False
+    row: dict[str, Any],
+    multimodal: bool = False,
+    with_step: bool = False,
+    with_seed: bool = False,
+    with_progress: bool = False,
 ) -> list[str]:
     """One evaluation summary (with `method` added) as table cells; `with_step` adds its training step,
-    `with_seed` its training seed."""
+    `with_seed` its training seed, `with_progress` its `progress_cell`."""
     low, high = row["success_ci95"]
     extra = []
     if multimodal:
@@ -87,6 +91,7 @@ def table_row(
         f"{row['mean_episode_length']:.1f}",
         f"{row['median_chunk_latency_ms']:.1f}",
         *extra,
+        *([progress_cell(row.get("progress_rates"))] if with_progress else []),
     ]
 
 
@@ -113,13 +118,7 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     with_seed = len({r.get("seed") for r in rows} - {None}) > 1  # rows without one: the default seed
     columns = [*TABLE_COLUMNS[:2], *(["step"] if with_step else []), *(["seed"] if with_seed else []), *TABLE_COLUMNS[2:]]
     header = [*columns, *(MULTIMODAL_COLUMNS if multimodal else ()), *(["progress"] if with_progress else [])]
-    cells = [
-        header,
-        *(
-            [*table_row(r, multimodal, with_step, with_seed), *([progress_cell(r.get("progress_rates"))] if with_progress else [])]
-            for r in rows
-        ),
-    ]
+    cells = [header, *(table_row(r, multimodal, with_step, with_seed, with_progress) for r in rows)]
     widths = [max(len(line[i]) for line in cells) for i in range(len(header))]
 
     def fmt(line: list[str]) -> str:
