@@ -115,7 +115,9 @@ def test_flow_matching_and_maniflow_objectives():
     maniflow = OneStepFlowConfig(objective="maniflow")
     assert maniflow.uses_consistency and not maniflow.uses_energy and maniflow.span_queries()
     # Every objective but the default leaves the energy score off.
-    assert [name for name, o in OBJECTIVES.items() if o.energy_weight > 0] == ["default"]
+    # (The cost screens "cut_*" and "lean_*" of this commit are the default with one or more parts cut.)
+    screens = ("cut_", "lean_")
+    assert [name for name, o in OBJECTIVES.items() if o.energy_weight > 0 and not name.startswith(screens)] == ["default"]
     # Switching the consistency part off is plain flow matching on the flow part, for every objective.
     assert not OneStepFlowConfig(use_rcaf=False).uses_energy
 
@@ -199,6 +201,12 @@ def test_invalid_values_name_field_and_value(field, value):
         OneStepFlowConfig(**{field: value})
     assert f"OneStepFlowConfig.{field}" in str(err.value)
     assert repr(value) in str(err.value) or str(value) in str(err.value)
+
+
+def test_the_spatial_softmax_encoder_is_a_backbone_without_pretrained_weights():
+    assert OneStepFlowConfig(vision_backbone="spatial_softmax").vision_backbone == "spatial_softmax"
+    with pytest.raises(OneStepFlowConfigError, match="OneStepFlowConfig.pretrained_backbone_weights="):
+        OneStepFlowConfig(vision_backbone="spatial_softmax", pretrained_backbone_weights="ResNet18_Weights.IMAGENET1K_V1")
 
 
 def test_teacher_path_needs_a_consistency_part():
