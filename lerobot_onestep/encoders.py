@@ -1,7 +1,7 @@
 """Observation encoders: turn a window of observations into DiTX conditioning tokens.
 
 Each observation step contributes one token per state vector (`observation.state`,
-`observation.environment_state`), one per camera (a ResNet-18 feature, globally pooled) and one for the
+`observation.environment_state`), one per camera (a ResNet-18 feature, globally pooled, or a small CNN's spatial-softmax keypoints) and one for the
 point cloud (`observation.point_cloud`, DP3's max-pooled point feature). Tokens get a learned embedding
 that tells the transformer which feature and which step they come from.
 """
@@ -68,6 +68,58 @@ class ResNetImageEncoder(nn.Module):
         return self.project(features)
 
 
+def spatial_softmax(features: Tensor) -> Tensor:
+    """Soft-argmax keypoints: (N, K, h, w) feature maps -> (N, 2K) expected (x, y) positions in [-1, 1] under
+    each channel's softmax over its h * w positions (Levine et al. 2016; Diffusion Policy's image head)."""
+    n, k, h, w = features.shape
+    attention = features.flatten(2).softmax(dim=-1).view(n, k, h, w)
+    ys = torch.linspace(-1.0, 1.0, h, device=features.device, dtype=features.dtype)
+    xs = torch.linspace(-1.0, 1.0, w, device=features.device, dtype=features.dtype)
+    x = (attention.sum(dim=2) * xs).sum(dim=-1)  # marginal over rows, then E[x]
+    y = (attention.sum(dim=3) * ys).sum(dim=-1)
+    return torch.cat([x, y], dim=1)
+
+
+class SpatialSoftmaxImageEncoder(nn.Module):
+    """A small CNN with a spatial-softmax keypoint head, one token per image (`vision_backbone="spatial_softmax"`).
+
+    Four 3x3 convolutions (32, 64, 64, 64 channels; the first and third of stride 2, so a 64 px image keeps a
+    16 x 16 map) with GroupNorm (BatchNorm without `use_group_norm`) and ReLU, a 1x1 convolution to
+    `SPATIAL_SOFTMAX_KEYPOINTS` maps, their soft-argmax positions (`spatial_softmax`) and a linear projection.
+    Unlike the ResNet's global average pool, the token says *where* things are in the image; at 64 px it costs
+    about a quarter of a ResNet-18's multiply-adds.
+    """
+
+    def __init__(self, config: OneStepFlowConfig):
+        super().__init__()
+
+        def norm(channels: int) -> nn.Module:
+            return nn.GroupNorm(max(1, channels // 16), channels) if config.use_group_norm else nn.BatchNorm2d(channels)
+
+        layers: list[nn.Module] = []
+        width = 3
+        for channels, stride in ((32, 2), (64, 1), (64, 2), (64, 1)):
+            layers += [nn.Conv2d(width, channels, 3, stride=stride, padding=1), norm(channels), nn.ReLU()]
+            width = channels
+        layers.append(nn.Conv2d(width, SPATIAL_SOFTMAX_KEYPOINTS, 1))
+        self.trunk = nn.Sequential(*layers)
+        self.project = nn.Linear(2 * SPATIAL_SOFTMAX_KEYPOINTS, config.dim_model)
+
+    def forward(self, images: Tensor) -> Tensor:
+        """(N, 3, H, W) images (already cropped, see `crop_images`) -> (N, dim_model) tokens."""
+        return self.project(spatial_softmax(self.trunk(images)))
+
+
+SPATIAL_SOFTMAX_KEYPOINTS = 32
+IMAGE_ENCODERS = {"spatial_softmax": SpatialSoftmaxImageEncoder}
+"""Image encoders by `vision_backbone`, besides torchvision's ResNets ("resnet18", ...)."""
+
+
+def image_encoder(config: OneStepFlowConfig) -> nn.Module:
+    """The encoder `config.vision_backbone` names."""
+    return IMAGE_ENCODERS.get(config.vision_backbone, ResNetImageEncoder)(config)
+
+
 class DP3Encoder(nn.Module):
     """3D Diffusion Policy's point encoder (Ze et al. 2024): one token for an unordered point cloud.
 
@@ -124,7 +176,7 @@ class ObservationEncoder(nn.Module):
         self.image_keys = list(config.image_features)
         if self.image_keys:
             n_encoders = len(self.image_keys) if config.use_separate_rgb_encoder_per_camera else 1
-            self.image_encoders = nn.ModuleList(ResNetImageEncoder(config) for _ in range(n_encoders))
+            self.image_encoders = nn.ModuleList(image_encoder(config) for _ in range(n_encoders))
         self.point_cloud_keys = [OBS_POINT_CLOUD] if config.point_cloud_feature is not None else []
         if self.point_cloud_keys:
             self.point_cloud_encoder = DP3Encoder(

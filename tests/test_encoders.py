@@ -8,7 +8,14 @@ from torch import nn
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_onestep import OneStepFlowConfig
-from lerobot_onestep.encoders import DP3Encoder, ObservationEncoder, crop_images
+from lerobot_onestep.encoders import (
+    SPATIAL_SOFTMAX_KEYPOINTS,
+    DP3Encoder,
+    ObservationEncoder,
+    SpatialSoftmaxImageEncoder,
+    crop_images,
+    spatial_softmax,
+)
 
 from conftest import ACTION_DIM, IMAGE_SHAPE, STATE_DIM, TINY_MODEL, make_batch
 
@@ -178,3 +185,34 @@ def test_colour_channels_are_used_only_when_asked():
         enc = ObservationEncoder(cfg).eval()
         assert enc.point_cloud_encoder.point_mlp[0].in_features == (6 if use_color else 3)
         assert torch.allclose(enc(batch), enc(recoloured)) is not use_color
+
+
+# ========= the spatial-softmax encoder =========
+
+
+def test_spatial_softmax_returns_each_maps_expected_position():
+    maps = torch.full((2, 3, 5, 9), -1e4)
+    maps[0, 0, 0, 0] = 0.0  # top-left: (x, y) = (-1, -1)
+    maps[0, 1, 4, 8] = 0.0  # bottom-right: (1, 1)
+    maps[0, 2, 2, 6] = 0.0  # row 2 of 5 (y = 0), column 6 of 9 (x = 0.5)
+    maps[1] = 0.0  # flat: the centre
+    keypoints = spatial_softmax(maps)
+    assert keypoints.shape == (2, 6)  # x of the K maps, then their y
+    torch.testing.assert_close(keypoints[0], torch.tensor([-1.0, 1.0, 0.5, -1.0, 1.0, 0.0]))
+    torch.testing.assert_close(keypoints[1], torch.zeros(6), atol=1e-6, rtol=0)
+
+
+def test_spatial_softmax_encoder_gives_one_token_per_image_from_keypoints(features):
+    cfg = OneStepFlowConfig(**features, **TINY_MODEL, vision_backbone="spatial_softmax")
+    enc = ObservationEncoder(cfg)
+    image_encoder = enc.image_encoders[0]
+    assert isinstance(image_encoder, SpatialSoftmaxImageEncoder)
+    assert image_encoder.project.in_features == 2 * SPATIAL_SOFTMAX_KEYPOINTS
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in enc.modules())
+    tokens = enc(make_batch(batch_size=3))
+    assert tokens.shape == (3, 4, TINY_MODEL["dim_model"])
+    # Its parameters: under a fiftieth of the ResNet-18 encoder's.
+    resnet = ObservationEncoder(OneStepFlowConfig(**features, **TINY_MODEL)).image_encoders[0]
+    count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+    assert count(image_encoder) * 50 < count(resnet)
+

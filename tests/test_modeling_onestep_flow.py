@@ -503,8 +503,9 @@ def test_training_reduces_the_loss(state_features):
 # ========= save / load =========
 
 
-def test_save_load_roundtrip_keeps_weights_ema_counter_and_actions(features, tmp_path):
-    policy = make_policy(features)
+@pytest.mark.parametrize("backbone", ["resnet18", "spatial_softmax"])
+def test_save_load_roundtrip_keeps_weights_ema_counter_and_actions(features, tmp_path, backbone):
+    policy = make_policy(features, vision_backbone=backbone)
     randomise_heads(policy)
     for _ in range(3):
         policy.update()
