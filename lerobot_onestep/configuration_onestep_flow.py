@@ -35,14 +35,6 @@ class Objective:
         energy_weight: Weight of the energy score (`losses.energy_distance`) of the student's one-step chunks
             from `energy_draws` noise draws per observation against the demonstrated chunk; 0: off.
         energy_draws: Noise draws per observation of the consistency part for the energy score.
-        energy_share: Share of the consistency part's observations that get the energy score's draws (at
-            least one observation): the term's expected gradient is the same on fewer observations, its cost
-            falls with the share.
-        adaptive_tail: The tail's steps are no longer than those of the target at span 1: a span dt takes
-            ceil(N dt) of them (`losses.rcaf_target`'s `max_tail_step`) instead of N, and the teacher is
-            called only for rows still stepping. False: N steps at every span (the paper).
-        dtfc: Whether the flow part trains DTFC where `use_dtfc` (the ablation switch) is on; False leaves the
-            flow part's second timestep, and its share of the student call, out.
         schedule: Learning-rate schedule, "wsd" (`lerobot_onestep.schedule`) or "cosine" (LeRobot's).
     """
 
@@ -56,16 +48,12 @@ class Objective:
     warmup_steps: int = 0
     energy_weight: float = 0.0
     energy_draws: int = 0
-    energy_share: float = 1.0
-    adaptive_tail: bool = False
-    dtfc: bool = True
     schedule: str = "wsd"
 
     def __post_init__(self) -> None:
         assert self.target in ("rcaf", "maniflow", "none"), self.target
         assert self.anchor in RCAF_ANCHORS and self.form in RCAF_FORMS and self.tail in RCAF_TAILS
         assert self.consistency_loss in CONSISTENCY_DISTANCES and self.schedule in ("wsd", "cosine")
-        assert 0.0 < self.energy_share <= 1.0, self.energy_share
 
     def span_queries(self) -> list[str]:
         """Where this target queries its teacher at spans dt > 0, which a flow-matching teacher never learnt;
@@ -90,31 +78,6 @@ OBJECTIVES = {
         target="rcaf", anchor="model", form="direct", tail="instantaneous", recursive_steps=9,
         query_fraction=0.25, consistency_loss="l1", warmup_steps=500, energy_weight=1.0, energy_draws=8,
         schedule="wsd",
-    ),
-    "lean_s125": Objective(
-        target="rcaf", anchor="model", form="direct", tail="instantaneous", recursive_steps=9,
-        query_fraction=0.25, consistency_loss="l1", warmup_steps=500, energy_weight=1.0, energy_draws=8,
-        energy_share=0.125, adaptive_tail=True, dtfc=False, schedule="wsd",
-    ),
-    "lean_r4": Objective(
-        target="rcaf", anchor="model", form="direct", tail="instantaneous", recursive_steps=4,
-        query_fraction=0.25, consistency_loss="l1", warmup_steps=500, energy_weight=1.0, energy_draws=8,
-        energy_share=0.25, adaptive_tail=True, dtfc=False, schedule="wsd",
-    ),
-    "cut_dtfc": Objective(
-        target="rcaf", anchor="model", form="direct", tail="instantaneous", recursive_steps=9,
-        query_fraction=0.25, consistency_loss="l1", warmup_steps=500, energy_weight=1.0, energy_draws=8,
-        dtfc=False, schedule="wsd",
-    ),
-    "cut_energy": Objective(
-        target="rcaf", anchor="model", form="direct", tail="instantaneous", recursive_steps=9,
-        query_fraction=0.25, consistency_loss="l1", warmup_steps=500, energy_weight=1.0, energy_draws=8,
-        energy_share=0.25, schedule="wsd",
-    ),
-    "cut_tail": Objective(
-        target="rcaf", anchor="model", form="direct", tail="instantaneous", recursive_steps=9,
-        query_fraction=0.25, consistency_loss="l1", warmup_steps=500, energy_weight=1.0, energy_draws=8,
-        adaptive_tail=True, schedule="wsd",
     ),
     # Algorithm 4 as written: RCAF with the data anchor, the residual form, a span-conditioned 2-step tail,
     # squared error (Eq. 6-8), and the cosine decay the paper trains with.
@@ -520,7 +483,7 @@ class OneStepFlowConfig(PreTrainedConfig):
     @property
     def uses_dtfc(self) -> bool:
         """Whether the flow part trains DTFC (off under `objective="flow_matching"`)."""
-        return self.use_dtfc and self.recipe.target != "none" and self.recipe.dtfc
+        return self.use_dtfc and self.recipe.target != "none"
 
     @property
     def uses_cfm(self) -> bool:

@@ -26,10 +26,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor
 
-VelocityField = Callable[..., Tensor]
-"""A velocity field ``v(x, t, dt)`` with ``x`` of shape (B, H, D) and ``t``, ``dt`` of shape (B,). Called with
-``rows`` (an index tensor) as well, ``v(x, t, dt, rows=rows)``, it serves only those rows of its batch (their
-observations): `rcaf_target` with ``max_tail_step`` queries the rows whose tail is not finished."""
+VelocityField = Callable[[Tensor, Tensor, Tensor], Tensor]
+"""A velocity field ``v(x, t, dt)`` with ``x`` of shape (B, H, D) and ``t``, ``dt`` of shape (B,)."""
 
 # Slack for `t_start + span <= 1`: spans and starts are sampled in floating point.
 _TIME_TOLERANCE = 1e-6
@@ -216,7 +214,6 @@ def rcaf_target(
     anchor: str = "data",
     form: str = "residual",
     tail: str = "span",
-    max_tail_step: float | None = None,
 ) -> RCAFTarget:
     """Build the RCAF velocity target of Algorithm 1, with ``xi`` from Eq. 5 (eq:xi_combined).
 
@@ -256,11 +253,6 @@ def rcaf_target(
         anchor: one of `RCAF_ANCHORS` (default "data", the paper).
         form: one of `RCAF_FORMS` (default "residual", the paper).
         tail: one of `RCAF_TAILS` (default "span", the paper).
-        max_tail_step: None (the paper): every row's tail takes ``recursive_steps`` steps. A length ``> 0``: a
-            row takes the fewest steps, at most ``recursive_steps``, that are no longer than this, and the
-            teacher is called only for the rows still stepping (``teacher(x, t, dt, rows=rows)``). With
-            ``(1 - anchor_ratio) / recursive_steps`` a span ``dt`` takes ``ceil(recursive_steps * dt)`` steps:
-            every target moves in steps as fine as the one at span 1, and short spans cost fewer calls.
 
     Returns:
         RCAFTarget(x_start, v_target, xi, v_anchor), all detached.
@@ -277,8 +269,6 @@ def rcaf_target(
         raise ValueError(f"form must be one of {RCAF_FORMS}, got {form!r}")
     if tail not in RCAF_TAILS:
         raise ValueError(f"tail must be one of {RCAF_TAILS}, got {tail!r}")
-    if max_tail_step is not None and not max_tail_step > 0.0:
-        raise ValueError(f"max_tail_step must be None or > 0, got {max_tail_step}")
     _check_spans(x0, x1, t_start, span, allow_zero_span=False)
 
     with torch.no_grad():
@@ -300,28 +290,16 @@ def rcaf_target(
         t_1 = t_start + dt_anchor
         x_curr = x_start + v_anchor * _per_sample(dt_anchor, x0)
 
-        # 3. Teacher N-step recursive tail over [t_1, t_end] (per row: n_steps[b] <= N steps).
-        if max_tail_step is None:
-            n_steps = torch.full_like(span, recursive_steps, dtype=torch.long)
-            n_every, n_most = recursive_steps, recursive_steps
-        else:
-            # The slack keeps a span of exactly k steps at k despite rounding in t_end - t_1.
-            n_steps = torch.ceil((t_end - t_1) / max_tail_step - _TIME_TOLERANCE).long().clamp(1, recursive_steps)
-            n_every, n_most = int(n_steps.min()), int(n_steps.max())
-        dt_sub = (t_end - t_1) / n_steps
+        # 3. Teacher N-step recursive tail over [t_1, t_end].
+        dt_sub = (t_end - t_1) / recursive_steps
+        dt_sub_b = _per_sample(dt_sub, x0)
         tail_span = dt_sub if tail == "span" else torch.zeros_like(dt_sub)
         d_rec = torch.zeros_like(x_start)
-        for i in range(1, n_most + 1):
+        for i in range(1, recursive_steps + 1):
             t_c = t_1 + (i - 1) * dt_sub
-            if i <= n_every:  # every row still steps
-                step = teacher(x_curr, t_c, tail_span) * _per_sample(dt_sub, x0)
-                d_rec = d_rec + step
-                x_curr = x_curr + step
-            else:
-                rows = (n_steps >= i).nonzero().squeeze(1)
-                step = teacher(x_curr[rows], t_c[rows], tail_span[rows], rows=rows) * _per_sample(dt_sub[rows], x0)
-                d_rec = d_rec.index_add(0, rows, step)
-                x_curr = x_curr.index_add(0, rows, step)
+            step = teacher(x_curr, t_c, tail_span) * dt_sub_b
+            d_rec = d_rec + step
+            x_curr = x_curr + step
 
         # 4. The target: the paper's residual correction xi (Eq. 5), or the direct unit-gain form.
         if form == "residual":

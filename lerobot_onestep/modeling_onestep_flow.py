@@ -594,8 +594,8 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             with torch.no_grad():
                 teacher_cond = teacher_model.encode({k: v[cons] for k, v in window.items()}, cropped=True)
 
-            def teacher(x: Tensor, t: Tensor, dt: Tensor, rows: Tensor | None = None) -> Tensor:
-                return teacher_model.velocity(x, t, dt, teacher_cond if rows is None else teacher_cond[rows])
+            def teacher(x: Tensor, t: Tensor, dt: Tensor) -> Tensor:
+                return teacher_model.velocity(x, t, dt, teacher_cond)
 
             if recipe.target == "rcaf":
                 span = cfg.dt_min + (1 - cfg.dt_min) * torch.rand(n_cons, generator=gen, device=device)
@@ -617,7 +617,6 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                     anchor=recipe.anchor,
                     form=recipe.form,
                     tail=recipe.tail,
-                    max_tail_step=(1 - cfg.anchor_ratio) / cfg.tail_steps if recipe.adaptive_tail else None,
                 )
                 x_s, v_target_c = rcaf.x_start, rcaf.v_target
                 if rcaf.xi is not None:
@@ -645,9 +644,8 @@ class OneStepFlowPolicy(PreTrainedPolicy):
                 # The energy score's chunks: each observation of the part again, from `energy_draws` fresh noise
                 # draws at the query point (0, 1), drawn last so that the rest of the step is the same with the
                 # term or without it. Their student rows follow the part's in the one batched call.
-                n_energy_obs = max(1, round(recipe.energy_share * n_cons))
-                n_energy = n_energy_obs * recipe.energy_draws
-                repeat = torch.arange(n_energy_obs, device=device).repeat_interleave(recipe.energy_draws)
+                n_energy = n_cons * recipe.energy_draws
+                repeat = torch.arange(n_cons, device=device).repeat_interleave(recipe.energy_draws)
                 x0_e = torch.randn((n_energy, *x1.shape[1:]), generator=gen, device=device, dtype=x1.dtype)
                 cond_c = torch.cat([cond_c, cond_c[repeat]])
                 x_s = torch.cat([x_s, x0_e])
@@ -687,10 +685,9 @@ class OneStepFlowPolicy(PreTrainedPolicy):
             v_s = v_all[n_flow * (2 if cfg.uses_dtfc else 1) :]
             if n_energy:
                 # One-step chunks x0 + 1 * v(x0, 0, 1), per observation, against its demonstrated chunk.
-                shape = (n_energy_obs, recipe.energy_draws, *x1.shape[1:])
+                shape = (n_cons, recipe.energy_draws, *x1.shape[1:])
                 student_chunks = (x0_e + v_s[n_cons:]).reshape(shape)
-                reference = x1[cons][:n_energy_obs, None]
-                loss_energy = losses.energy_distance(student_chunks, reference, valid=valid[cons][:n_energy_obs])
+                loss_energy = losses.energy_distance(student_chunks, x1[cons][:, None], valid=valid[cons])
                 total = total + recipe.energy_weight * loss_energy
                 info["loss_energy"] = loss_energy.item()
                 v_s = v_s[:n_cons]

@@ -115,9 +115,7 @@ def test_flow_matching_and_maniflow_objectives():
     maniflow = OneStepFlowConfig(objective="maniflow")
     assert maniflow.uses_consistency and not maniflow.uses_energy and maniflow.span_queries()
     # Every objective but the default leaves the energy score off.
-    # (The cost screens "cut_*" and "lean_*" of this commit are the default with one or more parts cut.)
-    screens = ("cut_", "lean_")
-    assert [name for name, o in OBJECTIVES.items() if o.energy_weight > 0 and not name.startswith(screens)] == ["default"]
+    assert [name for name, o in OBJECTIVES.items() if o.energy_weight > 0] == ["default"]
     # Switching the consistency part off is plain flow matching on the flow part, for every objective.
     assert not OneStepFlowConfig(use_rcaf=False).uses_energy
 

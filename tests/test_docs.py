@@ -240,8 +240,8 @@ def test_package_sources_carry_no_date_stamp():
 COMMAND_PAGES = sorted(
     [ROOT / "README.md", *(ROOT / "docs").glob("*.md"), *(ROOT / "examples").rglob("*.md")]
 )
-# A code block that opens with this line quotes a removed variant, to be run in a checkout of that commit.
-OLD_COMMIT_MARK = "# at commit 12f442f"
+# A code block that opens with "# at commit <hash>" quotes a removed variant, to be run in a checkout of that commit.
+OLD_COMMIT_MARK = re.compile(r"# at commit [0-9a-f]{7,40}\b")
 
 
 def shell_blocks(text: str) -> list[str]:
@@ -268,7 +268,7 @@ def quoted_commands(program: str) -> list[tuple[str, list[str]]]:
     found = []
     for page in COMMAND_PAGES:
         for block in shell_blocks(page.read_text(encoding="utf-8")):
-            if block.startswith(OLD_COMMIT_MARK):
+            if OLD_COMMIT_MARK.match(block):
                 assert page.name == "experiments.md", f"{page}: only the experiments record quotes old commits"
                 continue
             for words in shell_commands(block):

@@ -697,61 +697,6 @@ def test_rcaf_instantaneous_tail_distills_the_teachers_euler_sampler() -> None:
     assert not torch.allclose(span_tail.v_target, out.v_target)
 
 
-def test_rcaf_adaptive_tail_steps_no_longer_than_the_querys_and_calls_only_rows_still_stepping() -> None:
-    # Spans 1, 0.5, 0.3, 0.1 with N = 9 and steps of at most (1 - rho) / N: ceil(9 * span) = 9, 5, 3, 1 steps.
-    x0, x1 = _randn(4, 4, 2, seed=30), _randn(4, 4, 2, seed=31)
-    t_start = torch.tensor([0.0, 0.2, 0.1, 0.6], dtype=DTYPE)
-    span = torch.tensor([1.0, 0.5, 0.3, 0.1], dtype=DTYPE)
-    rho, n_steps = 0.2, 9
-    bias = torch.tensor([0.1, -0.2, 0.3, 0.05], dtype=DTYPE)  # each row's own observation
-    rows_called = []
-
-    def teacher(x: Tensor, t: Tensor, dt: Tensor, rows: Tensor | None = None) -> Tensor:
-        rows_called.append(None if rows is None else rows.tolist())
-        own = bias if rows is None else bias[rows]
-        return _curved_teacher(x, t, dt) + own[:, None, None]
-
-    out = rcaf_target(
-        teacher, x0, x1, t_start, span, anchor_ratio=rho, recursive_steps=n_steps, residual_clamp=5.0,
-        anchor="model", form="direct", tail="instantaneous", max_tail_step=(1 - rho) / n_steps,
-    )
-    # The anchor and the first tail step for every row, then only the rows with steps left.
-    assert rows_called == [None, None, [0, 1, 2], [0, 1, 2], [0, 1], [0, 1], [0], [0], [0], [0]]
-    for b, steps in enumerate([9, 5, 3, 1]):
-        row = lambda v: v[b : b + 1]  # noqa: E731
-        ts, dt = row(t_start), row(span)
-
-        def field(x, t, b=b):
-            return _curved_teacher(x, t, torch.zeros_like(t)) + bias[b]
-
-        x = (1 - ts) * row(x0) + ts * row(x1)
-        x_start, t = x.clone(), ts.clone()
-        for h in [rho * dt] + [(1 - rho) * dt / steps] * steps:
-            x, t = x + field(x, t) * h, t + h
-        torch.testing.assert_close(row(out.v_target) * dt, x - x_start, rtol=0, atol=1e-10)
-
-
-def test_rcaf_adaptive_tail_at_span_one_is_the_fixed_tail() -> None:
-    x0, x1 = _randn(3, 4, 2, seed=32), _randn(3, 4, 2, seed=33)
-    zeros, ones = torch.zeros(3, dtype=DTYPE), torch.ones(3, dtype=DTYPE)
-    args = {"anchor_ratio": 0.2, "recursive_steps": 9, "residual_clamp": 5.0, "anchor": "model", "form": "direct",
-            "tail": "instantaneous"}
-    fixed = rcaf_target(_curved_teacher, x0, x1, zeros, ones, **args)
-    adaptive = rcaf_target(_curved_teacher, x0, x1, zeros, ones, max_tail_step=0.8 / 9, **args)
-    torch.testing.assert_close(adaptive.v_target, fixed.v_target, rtol=0, atol=0)
-
-
-@pytest.mark.parametrize("max_tail_step", [0.0, -0.1, float("nan")])
-def test_rcaf_target_rejects_a_tail_step_that_is_not_positive(max_tail_step: float) -> None:
-    x = _randn(2, 3, 2)
-    t = torch.tensor([0.1, 0.2], dtype=DTYPE)
-    with pytest.raises(ValueError, match="max_tail_step"):
-        rcaf_target(
-            lambda x, t, dt: x, x, x, t, t, anchor_ratio=0.2, recursive_steps=2, residual_clamp=5.0,
-            max_tail_step=max_tail_step,
-        )
-
-
 @pytest.mark.parametrize(
     ("kwargs", "name"),
     [
