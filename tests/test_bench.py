@@ -223,6 +223,19 @@ def test_latency_camera_row_times_both_so101_camera_policies_at_bench_size(tmp_p
     assert all_finite(result)
 
 
+def test_latency_camera_row_times_onestep_flow_with_the_spatial_softmax_encoder(tmp_path):
+    from lerobot_onestep.bench.latency import main
+
+    path = tmp_path / "latency_camera_spatial_softmax.json"
+    assert main(["--camera", "--quick", "--vision-backbone", "spatial_softmax", "--json", str(path)]) == 0
+    result = json.loads(path.read_text())
+    onestep, act = result["onestep_flow"], result["act"]
+    assert onestep["vision_backbone"] == "spatial_softmax" and act["vision_backbone"] == "resnet18"
+    # Two cameras through one shared small CNN: a small share of ACT's ResNet-18.
+    assert 0 < onestep["image_encoder_params"] * 20 < act["image_encoder_params"]
+    assert onestep["training_step_ms"] > 0 and math.isfinite(result["ratios"]["onestep_nfe1_over_act"])
+
+
 def test_camera_row_policies_encode_both_cameras_once_per_chunk():
     onestep, act = build_camera_policies()
     for config in (onestep.config, act.config):

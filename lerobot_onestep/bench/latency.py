@@ -348,12 +348,14 @@ def camera_features() -> dict:
     )
 
 
-def build_camera_policies(seed: int = 0) -> tuple[OneStepFlowPolicy, ACTPolicy]:
-    """onestep_flow and ACT of the camera row, at the benchmark's bench size (`SIZES`, `ACT_SIZES`)."""
+def build_camera_policies(
+    seed: int = 0, vision_backbone: str = "resnet18"
+) -> tuple[OneStepFlowPolicy, ACTPolicy]:
+    """onestep_flow (its cameras through `vision_backbone`) and ACT (its own ResNet-18) of the camera row, at
+    the benchmark's bench size (`SIZES`, `ACT_SIZES`)."""
     features = camera_features()
-    onestep = build_onestep(
-        policy_flag_overrides(SIZES[CAMERA_SIZE][0]), features, seed, n_obs_steps=CAMERA_N_OBS_STEPS
-    )
+    overrides = {**policy_flag_overrides(SIZES[CAMERA_SIZE][0]), "vision_backbone": vision_backbone}
+    onestep = build_onestep(overrides, features, seed, n_obs_steps=CAMERA_N_OBS_STEPS)
     act_size = policy_flag_overrides(ACT_SIZES[CAMERA_SIZE])
     act = build_act(features, act_size["dim_model"], seed)
     if act.config.dim_feedforward != act_size["dim_feedforward"]:
@@ -598,6 +600,7 @@ def run_camera_latency(
     verbose: bool = True,
     train_repeats: tuple[int, int] | None = None,
     train_batch_size: int = CAMERA_TRAIN_BATCH,
+    vision_backbone: str = "resnet18",
 ) -> dict:
     """Time the camera row (module docstring): onestep_flow at NFE 1 and 10 and ACT, round-robin, then one
     training step of each (the default objective; ACT's own loss) at the camera harness's batch.
@@ -613,13 +616,14 @@ def run_camera_latency(
         verbose: print the block.
         train_repeats: (warm-up, timed) training steps of each policy, overriding the mode's.
         train_batch_size: the training steps' batch.
+        vision_backbone: onestep_flow's camera encoder (`OneStepFlowConfig.vision_backbone`); ACT keeps its own.
     """
     if precision not in PRECISIONS:
         raise ValueError(f"precision={precision!r} is invalid: expected one of {sorted(PRECISIONS)}.")
     device = torch.device(device)
     warm, timed = repeats if repeats is not None else REPEATS["quick" if quick else "full"]["camera"]
     features = camera_features()
-    onestep, act = (policy.to(device) for policy in build_camera_policies(seed))
+    onestep, act = (policy.to(device) for policy in build_camera_policies(seed, vision_backbone))
     observation = random_observation(features, 1, CAMERA_N_OBS_STEPS, torch.Generator().manual_seed(seed))
     observation = {key: value.to(device) for key, value in observation.items()}
     machine = machine_on(device)
@@ -814,6 +818,12 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="time only the camera row: SO-101 pixels_agent_pos (2 cameras 64 px), onestep_flow NFE 1 / 10 and ACT",
     )
+    parser.add_argument(
+        "--vision-backbone",
+        default="resnet18",
+        choices=["resnet18", "spatial_softmax"],
+        help="with --camera: onestep_flow's camera encoder (ACT keeps its ResNet-18); default resnet18",
+    )
     args = parser.parse_args(argv)
     if args.camera and args.diffusion_win is not None:
         parser.error("--diffusion-win times the state row; --camera times only the camera row.")
@@ -821,7 +831,12 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     if args.camera:
         result = run_camera_latency(
-            quick=args.quick, json_path=args.json, device=args.device, precision=args.precision, compile=args.compile
+            quick=args.quick,
+            json_path=args.json,
+            device=args.device,
+            precision=args.precision,
+            compile=args.compile,
+            vision_backbone=args.vision_backbone,
         )
         if not result["ditx_calls_ok"]:
             print("FAILED: NFE N != N DiTX calls", file=sys.stderr)
