@@ -27,7 +27,8 @@ The camera row (`--camera`, timed on its own) is the SO-101 `pixels_agent_pos` t
 `observation.state` (6 joint positions) and two 3x64x64 cameras (`observation.images.front`, `.wrist`),
 one observation step, horizon 16 / 8 executed, 6-d actions; onestep_flow at bench size (DiTX 4 x 128) at
 NFE 1 and 10 against ACT at bench size (width 104, chunking 16 / 8). Each policy's ResNet-18 (trained from
-scratch: no download) encodes both cameras inside the timed chunk, once per chunk whatever the NFE. The
+scratch: no download; `--vision-backbone spatial_softmax` gives onestep_flow its small keypoint CNN instead)
+encodes both cameras inside the timed chunk, once per chunk whatever the NFE. The
 row also times a training step of each at the camera harness's batch (32; forward, backward, clipping,
 the optimizer step, the EMA update): what a pixel run costs a step on this machine.
 
@@ -729,7 +730,7 @@ def format_camera_table(result: Mapping) -> str:
         f"torch {m['torch']}, {m['torch_threads']} threads",
         f"SO-101 pixels_agent_pos: {o['state_dim']}-d state + {len(o['cameras'])} cameras {c}x{h}x{w}, "
         f"{o['n_obs_steps']} obs step, horizon {o['horizon']} / {o['n_action_steps']}, {o['action_dim']}-d actions",
-        f"{'policy':<30}{'params':>10}{'ResNet':>10}{'ms':>10}{'GFLOP':>10}",
+        f"{'policy':<30}{'params':>10}{'cameras':>10}{'ms':>10}{'GFLOP':>10}",
     ]
     model = e["model"]
     for n in CAMERA_NFES:
