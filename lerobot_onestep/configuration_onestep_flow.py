@@ -349,14 +349,14 @@ class OneStepFlowConfig(PreTrainedConfig):
         )
         check(
             "pretrained_backbone_weights",
-            self.pretrained_backbone_weights is None or self.vision_backbone != "spatial_softmax",
-            "None with vision_backbone='spatial_softmax' (it has no pretrained weights)",
-        )
-        check(
-            "pretrained_backbone_weights",
             self.pretrained_backbone_weights is None
-            or (isinstance(self.pretrained_backbone_weights, str) and "_Weights." in self.pretrained_backbone_weights),
-            "None or a torchvision weights name such as 'ResNet18_Weights.IMAGENET1K_V1'",
+            or (
+                isinstance(self.pretrained_backbone_weights, str)
+                and "_Weights." in self.pretrained_backbone_weights
+                and self.vision_backbone != "spatial_softmax"
+            ),
+            "None or a torchvision weights name such as 'ResNet18_Weights.IMAGENET1K_V1' "
+            "(None with vision_backbone='spatial_softmax', which has no pretrained weights)",
         )
         check_bool("use_group_norm")
         check_bool("use_separate_rgb_encoder_per_camera")

@@ -1,9 +1,10 @@
 """Observation encoders: turn a window of observations into DiTX conditioning tokens.
 
 Each observation step contributes one token per state vector (`observation.state`,
-`observation.environment_state`), one per camera (a ResNet-18 feature, globally pooled, or a small CNN's spatial-softmax keypoints) and one for the
-point cloud (`observation.point_cloud`, DP3's max-pooled point feature). Tokens get a learned embedding
-that tells the transformer which feature and which step they come from.
+`observation.environment_state`), one per camera (a ResNet-18 feature, globally pooled, or a small CNN's
+spatial-softmax keypoints) and one for the point cloud (`observation.point_cloud`, DP3's max-pooled point
+feature). Tokens get a learned embedding that tells the transformer which feature and which step they come
+from.
 """
 
 from __future__ import annotations
@@ -68,6 +69,10 @@ class ResNetImageEncoder(nn.Module):
         return self.project(features)
 
 
+SPATIAL_SOFTMAX_KEYPOINTS = 32
+"""Keypoints (feature maps, each giving an (x, y) position) of `SpatialSoftmaxImageEncoder`."""
+
+
 def spatial_softmax(features: Tensor) -> Tensor:
     """Soft-argmax keypoints: (N, K, h, w) feature maps -> (N, 2K) expected (x, y) positions in [-1, 1] under
     each channel's softmax over its h * w positions (Levine et al. 2016; Diffusion Policy's image head)."""
@@ -110,7 +115,6 @@ class SpatialSoftmaxImageEncoder(nn.Module):
         return self.project(spatial_softmax(self.trunk(images)))
 
 
-SPATIAL_SOFTMAX_KEYPOINTS = 32
 IMAGE_ENCODERS = {"spatial_softmax": SpatialSoftmaxImageEncoder}
 """Image encoders by `vision_backbone`, besides torchvision's ResNets ("resnet18", ...)."""
 

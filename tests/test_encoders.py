@@ -215,4 +215,3 @@ def test_spatial_softmax_encoder_gives_one_token_per_image_from_keypoints(featur
     resnet = ObservationEncoder(OneStepFlowConfig(**features, **TINY_MODEL)).image_encoders[0]
     count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
     assert count(image_encoder) * 50 < count(resnet)
-

@@ -830,27 +830,20 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--diffusion-win times the state row; --camera times only the camera row.")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
+    common = {
+        "quick": args.quick,
+        "json_path": args.json,
+        "device": args.device,
+        "precision": args.precision,
+        "compile": args.compile,
+    }
     if args.camera:
-        result = run_camera_latency(
-            quick=args.quick,
-            json_path=args.json,
-            device=args.device,
-            precision=args.precision,
-            compile=args.compile,
-            vision_backbone=args.vision_backbone,
-        )
+        result = run_camera_latency(**common, vision_backbone=args.vision_backbone)
         if not result["ditx_calls_ok"]:
             print("FAILED: NFE N != N DiTX calls", file=sys.stderr)
             return 1
         return 0
-    result = run_latency(
-        quick=args.quick,
-        json_path=args.json,
-        device=args.device,
-        precision=args.precision,
-        compile=args.compile,
-        diffusion_win_width=args.diffusion_win,
-    )
+    result = run_latency(**common, diffusion_win_width=args.diffusion_win)
     failed = [name for name, ok in result["targets"].items() if not ok]
     if not result["ditx_calls_ok"]:
         failed.append("NFE N != N DiTX calls")
