@@ -6,7 +6,9 @@ own IK. A real SO-101 in LeRobot is commanded, and records its datasets, in join
 `SO101PickPlaceEnv` takes absolute joint position targets (degrees, gripper in percent open) and writes
 them straight to the arm's position actuators; the scripted expert produces such targets by running the
 package's IK on its controller's end-effector action. Everything else (scene, physics, cube and target
-sampling, the success test) is the package's, plus a wrist camera on the gripper (`WRIST_CAMERA`).
+sampling, the success test) is the package's, plus a wrist camera on the gripper (`WRIST_CAMERA`) and a
+green disc on the table where the target is (`TARGET_MARKER`): the package draws a new target every
+episode but renders nothing there, so without the disc no camera could show where the cube goes.
 
 Each episode's cube and target positions are a deterministic function of the seed passed to `reset`.
 """
@@ -70,6 +72,12 @@ GRIPPER_OPEN_PERCENT = 100.0
 # tilted 20 degrees towards the grasp point, the fixed jaw at the bottom of the frame and the moving jaw
 # at its right, as the printed mounts of real SO-101 wrist cameras hold one.
 WRIST_CAMERA_POSE = {"pos": [-0.07, 0.0, -0.03], "xyaxes": [0.0, 1.0, 0.0, -0.94, 0.0, -0.34], "fovy": 75.0}
+# The target as the cameras see it, as a real pick-and-place cell marks its drop spot: a flat green disc
+# on the table, centred on the target, as wide as the success test's PLACE_SUCCESS_DISTANCE. It is a mocap
+# body moved to each episode's target at reset, and visual only (it collides with nothing).
+TARGET_MARKER = "target"
+TARGET_MARKER_HALF_HEIGHT = 0.001  # metres; the table (the floor plane) is at z = 0
+TARGET_MARKER_RGBA = (0.15, 0.7, 0.25, 1.0)
 
 # How far an episode got, read from the simulator's state for evaluation only (no observation carries it).
 # Each stage needs the ones before it, reached at an earlier step or the same one:
@@ -82,11 +90,12 @@ LIFT_RISE = 0.03  # metres
 FIXED_JAW_BODY, MOVING_JAW_BODY, CUBE_BODY = "gripper", "moving_jaw_so101_v1", "block"
 
 
-def _scene_with_wrist_camera() -> mujoco.MjModel:
-    """The package's pick-place scene (`pick_scene.xml`) with WRIST_CAMERA mounted on the gripper.
+def _scene_with_wrist_camera_and_target() -> mujoco.MjModel:
+    """The package's pick-place scene (`pick_scene.xml`) with WRIST_CAMERA mounted on the gripper and the
+    TARGET_MARKER disc.
 
-    Cameras are appended after the scene's own, so every other id (bodies, joints, geoms, actuators,
-    the "front" camera) and the physics are those of the package's model.
+    The camera, the marker's body and its geom are appended after the scene's own, so every other id
+    (bodies, joints, geoms, actuators, the "front" camera) and the physics are those of the package's model.
     """
     spec = mujoco.MjSpec.from_file((ASSETS_DIR / "pick_scene.xml").as_posix())
     camera = spec.body("gripper").add_camera()
@@ -95,12 +104,21 @@ def _scene_with_wrist_camera() -> mujoco.MjModel:
     camera.alt.type = mujoco.mjtOrientation.mjORIENTATION_XYAXES
     camera.alt.xyaxes = WRIST_CAMERA_POSE["xyaxes"]
     camera.fovy = WRIST_CAMERA_POSE["fovy"]
+    marker = spec.worldbody.add_body()
+    marker.name = TARGET_MARKER
+    marker.mocap = True
+    disc = marker.add_geom()
+    disc.name = TARGET_MARKER
+    disc.type = mujoco.mjtGeom.mjGEOM_CYLINDER
+    disc.size = [PLACE_SUCCESS_DISTANCE, TARGET_MARKER_HALF_HEIGHT, 0.0]
+    disc.rgba = list(TARGET_MARKER_RGBA)
+    disc.contype = disc.conaffinity = 0
     return spec.compile()
 
 
 class _JointCommandedPickPlace(SO101PickPlaceGymEnv):
     """The package's pick-place env with its action replaced by the actuators' own command, in a scene
-    with a wrist camera.
+    with a wrist camera and the target marker.
 
     `SO101PickPlaceGymEnv.step` hands its action to `apply_action` and then does the task's bookkeeping
     (whether the cube has been carried, success, cube out of the workspace); overriding `apply_action`
@@ -110,15 +128,25 @@ class _JointCommandedPickPlace(SO101PickPlaceGymEnv):
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         # The package loads its scene file itself; its model is swapped for the same scene plus the wrist
-        # camera, carrying over what the package's constructors changed on the one they loaded.
-        model = _scene_with_wrist_camera()
+        # camera and the target marker, carrying over what the package's constructors changed on the one
+        # they loaded (the marker's geom, the last, keeps its own: it collides with nothing).
+        model = _scene_with_wrist_camera_and_target()
         model.opt.timestep = self._model.opt.timestep
         model.vis.global_.offwidth = self._model.vis.global_.offwidth
         model.vis.global_.offheight = self._model.vis.global_.offheight
-        model.geom_contype[:] = self._model.geom_contype  # the jaw pads' collisions
-        model.geom_conaffinity[:] = self._model.geom_conaffinity
+        package_geoms = self._model.ngeom
+        model.geom_contype[:package_geoms] = self._model.geom_contype  # the jaw pads' collisions
+        model.geom_conaffinity[:package_geoms] = self._model.geom_conaffinity
         self._model = model
         self._data = mujoco.MjData(model)
+        self._target_mocap = model.body(TARGET_MARKER).mocapid[0]
+
+    def reset(self, seed=None, **kwargs):
+        """The package's reset (arm home, new cube and target), then the marker moved onto the target."""
+        observation, info = super().reset(seed=seed, **kwargs)
+        self._data.mocap_pos[self._target_mocap] = (*self.goal_pos[:2], TARGET_MARKER_HALF_HEIGHT)
+        mujoco.mj_kinematics(self._model, self._data)  # the marker's pose for the frames rendered next
+        return observation, info
 
     def apply_action(self, ctrl: np.ndarray) -> None:
         """Hold an actuator command (5 arm angles then the gripper angle, radians) for one control step."""
